@@ -1,0 +1,107 @@
+"""
+Particle (k-nearest-neighbour) density and entropy estimates, batched in torch.
+
+Distances come from ``torch.cdist``, which uses a matrix product for large batches and
+never materialises the B x B x dim difference tensor.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+from torch import nn
+
+
+def knn_distances(points: th.Tensor, k: int, reference: th.Tensor | None = None, chunk_size: int = 4096) -> th.Tensor:
+    """
+    Euclidean distances from each point to its ``k`` nearest neighbours.
+
+    :param points: Query points, shape [N, dim].
+    :param k: Number of neighbours.
+    :param reference: Points to search among, shape [M, dim]. ``None`` searches among
+        ``points`` themselves and excludes each point's zero distance to itself.
+    :param chunk_size: Query rows per ``cdist`` call, which bounds memory at chunk_size x M.
+    :return: Distances sorted ascending, shape [N, k].
+    """
+    leave_one_out = reference is None
+    reference = points if reference is None else reference
+    needed = k + 1 if leave_one_out else k
+    if reference.shape[0] < needed:
+        raise ValueError(f"k={k} nearest neighbours need at least {needed} points, got {reference.shape[0]}.")
+    chunks = []
+    for start in range(0, points.shape[0], chunk_size):
+        distances = th.cdist(points[start : start + chunk_size], reference)
+        chunks.append(th.topk(distances, needed, dim=1, largest=False).values)
+    nearest = th.cat(chunks)
+    # The query itself is its own nearest neighbour at distance 0 (or ties with a duplicate, also 0).
+    return nearest[:, 1:] if leave_one_out else nearest
+
+
+def knn_log_density(mean_distances: th.Tensor, dim: int, scale: th.Tensor | float = 1.0, shift: float = 1e-6) -> th.Tensor:
+    """
+    Particle log-density, up to an additive constant: ``-dim * log(shift + r / scale)``.
+
+    A k-NN density estimate is proportional to r^-dim, with r the distance to the
+    neighbours; ``scale`` (a running RMS of r) makes ``shift`` a relative floor.
+
+    :param mean_distances: Mean distance to the k nearest neighbours, shape [N].
+    :param dim: Dimension of the space the distances live in.
+    :param scale: Distance scale.
+    :param shift: Floor that keeps the log finite for duplicated points.
+    :return: log-density estimates, shape [N].
+    """
+    return -dim * th.log(shift + mean_distances / scale)
+
+
+def log_unit_ball_volume(dim: int) -> float:
+    """log of the volume of the Euclidean unit ball in ``dim`` dimensions."""
+    return 0.5 * dim * math.log(math.pi) - math.lgamma(0.5 * dim + 1)
+
+
+def kozachenko_leonenko_entropy(points: th.Tensor, k: int = 12) -> float:
+    """
+    Kozachenko-Leonenko k-NN estimate of the differential entropy (nats) of a sample.
+
+    H = psi(N) - psi(k) + log V_dim + dim * mean_i log eps_i, with eps_i the distance
+    from point i to its k-th nearest neighbour among the others.
+
+    :param points: The sample, shape [N, dim], N > k.
+    :param k: Which neighbour to use.
+    :return: The entropy estimate.
+    """
+    points = points.double()
+    n, dim = points.shape
+    kth = knn_distances(points, k)[:, -1].clamp(min=1e-300)
+    digamma = th.special.digamma
+    n_t, k_t = th.tensor(float(n)), th.tensor(float(k))
+    return float(digamma(n_t) - digamma(k_t) + log_unit_ball_volume(dim) + dim * th.log(kth).mean())
+
+
+class RunningRMS(nn.Module):
+    """
+    Running root-mean-square of a stream of non-negative values, kept on the device.
+
+    It lives in the policy's state dict, so a saved model resumes with its scale, and it
+    is updated without a host synchronisation.
+    """
+
+    mean_square: th.Tensor
+    count: th.Tensor
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean_square", th.ones(()))
+        self.register_buffer("count", th.zeros(()))
+
+    @th.no_grad()
+    def update(self, values: th.Tensor) -> None:
+        """Fold a batch of values into the running mean of squares."""
+        batch_count = values.numel()
+        total = self.count + batch_count
+        self.mean_square.mul_(self.count / total).add_(values.pow(2).sum() / total)
+        self.count.copy_(total)
+
+    @property
+    def rms(self) -> th.Tensor:
+        return self.mean_square.sqrt()
