@@ -228,12 +228,6 @@ class SEMDICE(OffPolicyAlgorithm):
             use_sde_at_warmup=use_sde_at_warmup,
             support_multi_env=True,
         )
-        if not isinstance(self.action_space, spaces.Box):
-            raise ValueError(
-                f"SEMDICE needs a continuous (Box) action space, got {self.action_space}: its actor is a squashed "
-                "Gaussian. For finite state and action spaces, solve the problem exactly with sb3_semdice.tabular.semdice."
-            )
-
         self.alpha = alpha
         self.target_divergence = target_divergence
         self.f_divergence = f_divergence
@@ -254,6 +248,11 @@ class SEMDICE(OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
+        if not isinstance(self.action_space, spaces.Box):
+            raise ValueError(
+                f"SEMDICE needs a continuous (Box) action space, got {self.action_space}: its actor is a squashed "
+                "Gaussian. For finite state and action spaces, solve the problem exactly with sb3_semdice.tabular.semdice."
+            )
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
             self.replay_buffer_class = DictDICEReplayBuffer if is_dict else DICEReplayBuffer
