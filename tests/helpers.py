@@ -1,0 +1,50 @@
+"""Small environments for the tests."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+class EpisodeMarkerEnv(gym.Env):
+    """
+    Observation [env_id, episode, t]: every state says which episode it belongs to and how far in it is,
+    so the tests can tell whether a transition was filed under its episode's first observation.
+
+    :param env_id: Written into the observation.
+    :param episode_length: Steps per episode.
+    :param truncate: End episodes by truncation (a time limit) rather than termination.
+    :param dict_observations: Return a Dict observation with a scalar entry, as dm-control does.
+    """
+
+    def __init__(self, env_id: int = 0, episode_length: int = 5, truncate: bool = False, dict_observations: bool = False):
+        self.env_id = env_id
+        self.episode_length = episode_length
+        self.truncate = truncate
+        self.dict_observations = dict_observations
+        box = spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.observation_space = (
+            spaces.Dict({"marker": box, "scalar": spaces.Box(-np.inf, np.inf, (), np.float32)}) if dict_observations else box
+        )
+        self.action_space = spaces.Box(-1, 1, (2,), np.float32)
+        self.episode = -1
+        self.t = 0
+
+    def _obs(self):
+        marker = np.array([self.env_id, self.episode, self.t], dtype=np.float32)
+        if self.dict_observations:
+            return {"marker": marker, "scalar": np.float32(self.t)}
+        return marker
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episode += 1
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        ended = self.t >= self.episode_length
+        reward = float(self.np_random.normal())
+        return self._obs(), reward, ended and not self.truncate, ended and self.truncate, {}

@@ -1,0 +1,78 @@
+import math
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_semdice.common.density import (
+    RunningRMS,
+    knn_distances,
+    knn_log_density,
+    kozachenko_leonenko_entropy,
+    log_unit_ball_volume,
+)
+
+
+def test_knn_distances_match_brute_force():
+    generator = th.Generator().manual_seed(0)
+    points = th.randn(50, 3, generator=generator, dtype=th.float64)
+    brute = np.sort(np.linalg.norm(points[:, None].numpy() - points[None].numpy(), axis=-1), axis=1)[:, 1:5]
+    np.testing.assert_allclose(knn_distances(points, 4).numpy(), brute, atol=1e-10)
+    # Chunked evaluation gives the same answer.
+    np.testing.assert_allclose(knn_distances(points, 4, chunk_size=7).numpy(), brute, atol=1e-10)
+
+
+def test_knn_distances_to_a_reference_set_keep_the_nearest():
+    points = th.tensor([[0.0], [10.0]])
+    reference = th.tensor([[1.0], [3.0], [9.5]])
+    np.testing.assert_allclose(knn_distances(points, 2, reference=reference).numpy(), [[1.0, 3.0], [0.5, 7.0]])
+
+
+def test_knn_distances_need_enough_points():
+    with pytest.raises(ValueError, match="at least 7 points"):
+        knn_distances(th.zeros(6, 2), 6)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 5])
+def test_knn_log_density_tracks_a_gaussian_up_to_a_constant(dim):
+    generator = th.Generator().manual_seed(dim)
+    points = th.randn(6000, dim, generator=generator, dtype=th.float64)
+    estimate = knn_log_density(knn_distances(points, 6).mean(dim=1), dim, shift=0.0)
+    true = -0.5 * (points**2).sum(dim=1)
+    # In the well-sampled region the estimate is the true log-density plus a constant: slope 1.
+    inner = (points**2).sum(dim=1) < 2 * dim
+    slope = np.polyfit(true[inner].numpy(), estimate[inner].numpy(), 1)[0]
+    assert slope == pytest.approx(1.0, abs=0.15)
+
+
+def test_log_unit_ball_volume_closed_forms():
+    assert log_unit_ball_volume(1) == pytest.approx(math.log(2))
+    assert log_unit_ball_volume(2) == pytest.approx(math.log(math.pi))
+    assert log_unit_ball_volume(3) == pytest.approx(math.log(4 / 3 * math.pi))
+
+
+@pytest.mark.parametrize("dim", [1, 3, 8])
+def test_kozachenko_leonenko_entropy_of_a_gaussian(dim):
+    generator = th.Generator().manual_seed(10 + dim)
+    gaussian = 2.0 * th.randn(6000, dim, generator=generator)
+    true = 0.5 * dim * (1 + math.log(2 * math.pi)) + dim * math.log(2.0)
+    assert kozachenko_leonenko_entropy(gaussian, k=4) == pytest.approx(true, abs=0.1 + 0.02 * dim)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_kozachenko_leonenko_entropy_of_a_uniform(dim):
+    # Bounded supports bias k-NN estimates upwards as the dimension grows (boundary effect),
+    # so uniforms are checked in low dimensions only.
+    generator = th.Generator().manual_seed(20 + dim)
+    uniform = 3.0 * th.rand(6000, dim, generator=generator)
+    assert kozachenko_leonenko_entropy(uniform, k=4) == pytest.approx(dim * math.log(3.0), abs=0.12)
+
+
+def test_running_rms_matches_numpy():
+    rms = RunningRMS()
+    values = [th.rand(17) * 3, th.rand(5), th.rand(40) * 0.1]
+    for batch in values:
+        rms.update(batch)
+    expected = np.sqrt(np.mean(np.concatenate([v.numpy() for v in values]) ** 2))
+    assert float(rms.rms) == pytest.approx(expected, rel=1e-5)
+    assert "mean_square" in rms.state_dict()
