@@ -79,6 +79,11 @@ def _gradient_penalty(state_function: StateFunction, features: th.Tensor, thresh
     return F.relu(gradients.norm(dim=1) - threshold).pow(2).mean()
 
 
+def _set_requires_grad(modules: list[th.nn.Module], requires_grad: bool) -> None:
+    for module in modules:
+        module.requires_grad_(requires_grad)
+
+
 def _concat_observations(*observations: PyTorchObs) -> PyTorchObs:
     if isinstance(observations[0], dict):
         return {key: th.cat([obs[key] for obs in observations]) for key in observations[0]}  # type: ignore[index]
@@ -369,14 +374,17 @@ class SEMDICE(OffPolicyAlgorithm):
         q_loss.backward()  # type: ignore[union-attr]
         self.critic.optimizer.step()
 
-        # 7. The actor maximises log w(s, a~pi) plus its entropy.
+        # 7. The actor maximises log w(s, a~pi) plus its entropy. The Q heads are frozen meanwhile:
+        # the actor loss needs gradients through them, not for their weights.
         actions_pi, log_prob = self.actor.action_log_prob(obs)
+        _set_requires_grad(self.critic.q_networks, False)
         q_pi = th.min(th.cat(self.critic(obs, actions_pi), dim=1), dim=1).values
         log_w_pi = divergence.log_relu_f_prime_inv((q_pi - nu.detach()) / alpha)
         actor_loss = (ent_coef * log_prob - log_w_pi).mean()
         self.actor.optimizer.zero_grad()
         actor_loss.backward()
         self.actor.optimizer.step()
+        _set_requires_grad(self.critic.q_networks, True)
 
         with th.no_grad():
             w = divergence.ratio(e / alpha)
