@@ -46,7 +46,7 @@ def test_learns_on_pendulum_and_logs_every_diagnostic(f_divergence, initial_stat
     model = SEMDICE("MlpPolicy", "Pendulum-v1", f_divergence=f_divergence, initial_state=initial_state, **TINY)
     before = _parameters(model).clone()
     model.learn(160)
-    assert model._n_updates == 160 - 64 + 1 or model._n_updates > 90
+    assert model._n_updates == 160 - TINY["learning_starts"]
     assert not th.equal(before, _parameters(model))
     for key in LOGGED:
         value = model.logger.name_to_value[f"train/{key}"]
@@ -211,3 +211,14 @@ def test_nan_in_a_loss_names_the_term_and_the_update():
         model.mu_net.value_net[-1].bias.fill_(float("nan"))
     with pytest.raises(FloatingPointError, match=r"dual loss is nan at update \d+"):
         model.train(gradient_steps=1, batch_size=32)
+
+
+@pytest.mark.parametrize("domain", ["walker", "quadruped", "jaco"])
+def test_learns_on_each_urlb_pretraining_id(domain):
+    import sb3_semdice.envs  # noqa: F401
+
+    model = SEMDICE("MlpPolicy", f"urlb/{domain}-pretrain-v0", **TINY)
+    model.learn(300)
+    assert model._n_updates == 300 - TINY["learning_starts"]
+    assert np.isfinite(model.logger.name_to_value["train/dual_loss"])
+    assert np.all(model.replay_buffer.rewards[:300] == 0)  # the pre-training ids pay nothing
