@@ -471,13 +471,14 @@ class SEMDICE(OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dual_optimizer"]
         variables = []
-        for learned, optimizer, fixed in (
-            (self.log_ent_coef, "ent_coef_optimizer", "ent_coef_tensor"),
-            (self.log_alpha, "alpha_optimizer", "alpha_tensor"),
-        ):
-            if learned is not None:
-                variables.append("log_ent_coef" if optimizer == "ent_coef_optimizer" else "log_alpha")
-                state_dicts.append(optimizer)
-            else:
-                variables.append(fixed)
+        if self.ent_coef_optimizer is not None:
+            state_dicts.append("ent_coef_optimizer")
+            variables.append("log_ent_coef")
+        else:
+            variables.append("ent_coef_tensor")
+        if self.alpha_optimizer is not None:
+            state_dicts.append("alpha_optimizer")
+            variables.append("log_alpha")
+        else:
+            variables.append("alpha_tensor")
         return state_dicts, variables
