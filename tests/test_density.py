@@ -76,3 +76,12 @@ def test_running_rms_matches_numpy():
     expected = np.sqrt(np.mean(np.concatenate([v.numpy() for v in values]) ** 2))
     assert float(rms.rms) == pytest.approx(expected, rel=1e-5)
     assert "mean_square" in rms.state_dict()
+
+
+def test_running_rms_stays_positive_on_duplicate_points():
+    rms = RunningRMS()
+    rms.update(th.zeros(8))
+    assert float(rms.rms) > 0
+    points = th.zeros(8, 3)
+    log_density = knn_log_density(knn_distances(points, 2).mean(dim=1), 3, scale=rms.rms)
+    assert th.isfinite(log_density).all()

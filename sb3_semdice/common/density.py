@@ -12,6 +12,8 @@ import math
 import torch as th
 from torch import nn
 
+_MIN_RMS = 1e-8
+
 
 def knn_distances(points: th.Tensor, k: int, reference: th.Tensor | None = None, chunk_size: int = 4096) -> th.Tensor:
     """
@@ -104,4 +106,5 @@ class RunningRMS(nn.Module):
 
     @property
     def rms(self) -> th.Tensor:
-        return self.mean_square.sqrt()
+        """The running RMS, floored so that dividing by it stays finite when every value so far was 0."""
+        return self.mean_square.sqrt().clamp(min=_MIN_RMS)

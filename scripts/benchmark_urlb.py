@@ -1,0 +1,332 @@
+"""
+Reward-free pre-training on URLB: SEMDICE vs APT (SAC on a particle-based intrinsic reward) vs the
+uniform random policy, measured by the state entropy of the policy (DESIGN.md §5).
+
+Every learning method gets the same network sizes, batch size, learning rate, warm-up, update
+frequency and env-step budget. The policy's state entropy (``sb3_semdice.evaluation.state_entropy``:
+stochastic policy, ``--n-states`` states of complete episodes, k-NN estimate in the shipped per-domain
+units) is measured at step 0 and after every 1/``--eval-points`` of the budget. The random policy does
+not change, so it is measured once per seed and its curve is flat.
+
+Each finished run (domain, method, seed, configuration) is cached in ``--cache`` at once, so an
+interrupted benchmark resumes where it stopped and a re-run with the same flags only re-plots.
+
+Outputs:
+
+* ``--output`` (``benchmarks/urlb_pretrain.json``)::
+
+    {"config": {...the flags...},
+     "<domain>": {"<method>": {"steps": [0, ...],                   # env steps of the evaluations
+                               "entropy": [[seed values] per step],  # entropy[i][j]: step i, seed j
+                               "final_entropy": [per seed],          # = entropy[-1]
+                               "seeds": [...],
+                               "steps_per_second": [per seed]}}}     # env steps/s while learning, evals excluded
+
+* ``--plot`` (``benchmarks/urlb_pretrain.png``): entropy curves, mean +/- std over seeds, one panel per domain;
+* a markdown table of the final entropy (mean +/- std over seeds) on stdout.
+
+Usage (CPU-scale defaults: 50k steps, nets [256, 256], batch 256, 3 seeds)::
+
+    MUJOCO_GL=disable python scripts/benchmark_urlb.py
+    python scripts/benchmark_urlb.py --steps 3000 --seeds 0 --domains walker   # smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import numbers
+import os
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import sb3_semdice.envs  # noqa: E402, F401  (registers the urlb/... ids)
+from sb3_semdice import SEMDICE  # noqa: E402
+from sb3_semdice.baselines import APT  # noqa: E402
+from sb3_semdice.envs import urlb_env_id  # noqa: E402
+from sb3_semdice.evaluation import state_entropy  # noqa: E402
+
+DOMAINS = ("walker", "quadruped")
+METHODS = ("semdice", "apt", "random")
+ROOT = Path(__file__).resolve().parents[1]
+# Evaluation rollouts use a seed apart from the training seed.
+EVAL_SEED_OFFSET = 10_000
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--steps", type=int, default=50_000, help="env-step budget of each run")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--eval-points", type=int, default=10, help="evaluations after step 0 (every budget/eval-points steps)")
+    parser.add_argument("--n-states", type=int, default=10_000, help="states per entropy evaluation")
+    parser.add_argument("--entropy-k", type=int, default=12, help="neighbour of the entropy estimator")
+    # Shared by SEMDICE and APT.
+    parser.add_argument("--net-arch", type=int, nargs="+", default=[256, 256], help="hidden sizes of every network")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--learning-rate", type=float, default=3e-4)
+    parser.add_argument("--learning-starts", type=int, default=5000, help="uniform random warm-up steps")
+    parser.add_argument("--train-freq", type=int, default=2, help="env steps per gradient update")
+    parser.add_argument("--gamma", type=float, default=0.99)
+    # SEMDICE.
+    parser.add_argument("--alpha", default="0.5", help="SEMDICE's alpha: a float or 'auto'")
+    parser.add_argument("--semdice-knn-k", type=int, default=6, help="SEMDICE's in-batch k-NN density k")
+    parser.add_argument("--semdice-ent-coef", default="auto", help="SEMDICE's actor entropy coefficient: a float or 'auto'")
+    parser.add_argument("--initial-state", choices=("data", "p0"), default="data", help="SEMDICE's initial-state term")
+    parser.add_argument("--semdice-kwargs", type=json.loads, default={}, help="further SEMDICE keywords, as JSON")
+    # APT.
+    parser.add_argument("--apt-knn-k", type=int, default=12, help="APT's k nearest neighbours")
+    parser.add_argument("--apt-kwargs", type=json.loads, default={}, help="further APT / SAC keywords, as JSON")
+    # Running.
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain.json")
+    parser.add_argument("--plot", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain.png")
+    parser.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain_runs.json", help="per-run results")
+    parser.add_argument("--rerun", action="store_true", help="ignore cached runs (and overwrite them)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.eval_points < 1 or args.steps % args.eval_points:
+        parser.error(f"--steps ({args.steps}) must be a positive multiple of --eval-points ({args.eval_points}).")
+    return args
+
+
+def shared_config(args: argparse.Namespace) -> dict[str, Any]:
+    """Settings every run's result depends on."""
+    return {
+        "steps": args.steps,
+        "eval_points": args.eval_points,
+        "n_states": args.n_states,
+        "entropy_k": args.entropy_k,
+    }
+
+
+def method_config(args: argparse.Namespace, method: str) -> dict[str, Any]:
+    """The model's keyword arguments (JSON-able); empty for the random policy."""
+    if method == "random":
+        return {}
+    common = {
+        "learning_rate": args.learning_rate,
+        "buffer_size": args.steps,
+        "batch_size": args.batch_size,
+        "learning_starts": args.learning_starts,
+        "train_freq": args.train_freq,
+        "gradient_steps": 1,
+        "gamma": args.gamma,
+    }
+    if method == "semdice":
+        alpha = args.alpha if args.alpha.startswith("auto") else float(args.alpha)
+        ent_coef = args.semdice_ent_coef if args.semdice_ent_coef.startswith("auto") else float(args.semdice_ent_coef)
+        kwargs = {
+            **common,
+            "alpha": alpha,
+            "knn_k": args.semdice_knn_k,
+            "ent_coef": ent_coef,
+            "initial_state": args.initial_state,
+            "policy_kwargs": {"net_arch": args.net_arch, "state_net_arch": args.net_arch},
+            **args.semdice_kwargs,
+        }
+    else:
+        kwargs = {**common, "knn_k": args.apt_knn_k, "policy_kwargs": {"net_arch": args.net_arch}, **args.apt_kwargs}
+    return kwargs
+
+
+def run_key(domain: str, method: str, seed: int, config: dict[str, Any]) -> str:
+    digest = hashlib.sha1(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
+    return f"{domain}/{method}/seed{seed}/{digest}"
+
+
+class _TrainStats(BaseCallback):
+    """
+    Means of the ``train/*`` values (SEMDICE's and SAC's diagnostics) over the updates since the last
+    ``pop``; read at each rollout start, right after the previous rollout's update recorded them.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sums: dict[str, float] = defaultdict(float)
+        self.counts: dict[str, int] = defaultdict(int)
+
+    def _on_rollout_start(self) -> None:
+        for key, value in self.logger.name_to_value.items():
+            if key.startswith("train/") and key != "train/n_updates" and isinstance(value, numbers.Real):
+                self.sums[key] += float(value)
+                self.counts[key] += 1
+
+    def _on_step(self) -> bool:
+        return True
+
+    def pop(self) -> dict[str, float]:
+        means = {key: total / self.counts[key] for key, total in self.sums.items()}
+        self.sums.clear()
+        self.counts.clear()
+        return means
+
+
+def run_one(
+    domain: str, method: str, seed: int, args: argparse.Namespace, config: dict[str, Any], progress: tqdm
+) -> dict[str, Any]:
+    """Pre-train one method on one domain with one seed, evaluating along the way."""
+    env_id = urlb_env_id(domain, "pretrain")
+    eval_seed = EVAL_SEED_OFFSET + seed
+    chunk = args.steps // args.eval_points
+    steps = [i * chunk for i in range(args.eval_points + 1)]
+    measure = dict(n_states=args.n_states, k=args.entropy_k, seed=eval_seed)
+    eval_seconds = train_seconds = 0.0
+
+    if method == "random":
+        start = time.perf_counter()
+        entropy = state_entropy("random", env_id, **measure)
+        eval_seconds = time.perf_counter() - start
+        progress.update(args.steps)
+        return {"config": config, "steps": steps, "entropy": [entropy] * len(steps), "eval_seconds": eval_seconds}
+
+    algo = SEMDICE if method == "semdice" else APT
+    env = gym.make(env_id)
+    eval_env = gym.make(env_id)
+    model = algo("MlpPolicy", env, seed=seed, device=args.device, **config["model"])
+    train_stats = _TrainStats()
+    entropies, history = [], []
+    try:
+        for i, step in enumerate(steps):
+            if i > 0:
+                start = time.perf_counter()
+                model.learn(chunk, callback=train_stats, reset_num_timesteps=i == 1)
+                train_seconds += time.perf_counter() - start
+                progress.update(chunk)
+                history.append({"step": step, **train_stats.pop()})
+            start = time.perf_counter()
+            entropies.append(state_entropy(model, eval_env, **measure))
+            eval_seconds += time.perf_counter() - start
+            progress.set_postfix_str(f"{domain}/{method}/seed{seed} step {step}: H={entropies[-1]:.2f}")
+    finally:
+        env.close()
+        eval_env.close()
+    return {
+        "config": config,
+        "steps": steps,
+        "entropy": entropies,
+        "train_seconds": train_seconds,
+        "eval_seconds": eval_seconds,
+        "steps_per_second": args.steps / train_seconds,
+        "diagnostics": history,
+    }
+
+
+def load_cache(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def save_json(path: Path, data: dict[str, Any]) -> None:
+    """Write through a temporary file, so an interruption never leaves a truncated file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def aggregate(runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]], args: argparse.Namespace) -> dict[str, Any]:
+    """The output schema: {domain: {method: {steps, entropy[step][seed], final_entropy[seed], ...}}}."""
+    result: dict[str, Any] = {"config": {key: str(value) if isinstance(value, Path) else value for key, value in vars(args).items()}}
+    for (domain, method), seeded in runs.items():
+        curves = np.array([run["entropy"] for _, run in seeded])  # [seed, step]
+        result.setdefault(domain, {})[method] = {
+            "steps": seeded[0][1]["steps"],
+            "entropy": curves.T.tolist(),
+            "final_entropy": curves[:, -1].tolist(),
+            "seeds": [seed for seed, _ in seeded],
+            "steps_per_second": [run.get("steps_per_second") for _, run in seeded],
+        }
+    return result
+
+
+def plot(result: dict[str, Any], domains: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(domains), figsize=(5.5 * len(domains), 4), squeeze=False)
+    for ax, domain in zip(axes[0], domains):
+        for method, data in result[domain].items():
+            steps = np.array(data["steps"])
+            values = np.array(data["entropy"])  # [step, seed]
+            mean, std = values.mean(axis=1), values.std(axis=1)
+            ax.plot(steps, mean, marker="o", markersize=3, label=f"{method} (n={values.shape[1]})")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.set_title(f"{domain} (urlb/{domain}-pretrain-v0)")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("state entropy of the policy (nats, scaled units)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown_table(result: dict[str, Any], domains: list[str], methods: list[str]) -> str:
+    lines = ["| domain | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for domain in domains:
+        cells = []
+        for method in methods:
+            final = np.array(result[domain][method]["final_entropy"])
+            cells.append(f"{final.mean():.2f} ± {final.std():.2f}")
+        lines.append(f"| {domain} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    if args.threads is not None:
+        th.set_num_threads(args.threads)
+    cache = load_cache(args.cache)
+    plan = []
+    for domain in args.domains:
+        for method in args.methods:
+            config = {**shared_config(args), "model": method_config(args, method)}
+            for seed in args.seeds:
+                key = run_key(domain, method, seed, config)
+                plan.append((domain, method, seed, config, key, args.rerun or key not in cache))
+
+    todo = [item for item in plan if item[-1]]
+    print(f"{len(plan)} runs, {len(plan) - len(todo)} cached in {args.cache}, {len(todo)} to run.")
+    with tqdm(total=args.steps * len(todo), unit="step", disable=args.no_progress, file=sys.stdout) as progress:
+        for domain, method, seed, config, key, _ in todo:
+            cache[key] = run_one(domain, method, seed, args, config, progress)
+            save_json(args.cache, cache)
+
+    runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = {}
+    for domain, method, seed, _, key, _ in plan:
+        runs.setdefault((domain, method), []).append((seed, cache[key]))
+    result = aggregate(runs, args)
+    save_json(args.output, result)
+    plot(result, args.domains, args.plot)
+    print(f"\nFinal state entropy (nats, scaled units), mean ± std over seeds {args.seeds}, {args.steps} steps:\n")
+    print(markdown_table(result, args.domains, args.methods))
+    speeds = {
+        f"{domain}/{method}": np.mean(data["steps_per_second"])
+        for domain in args.domains
+        for method, data in result[domain].items()
+        if method != "random"
+    }
+    print("\nEnv steps/s while learning: " + ", ".join(f"{name} {speed:.0f}" for name, speed in speeds.items()))
+    print(f"wrote {args.output}, {args.plot}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""Baselines: APT's intrinsic reward against a hand computation, APT learning without env rewards, the
+random policy, and the URLB benchmark script end to end at a tiny size."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+
+import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
+
+from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
+
+TINY = {"learning_starts": 100, "batch_size": 32, "knn_k": 4, "policy_kwargs": {"net_arch": [16, 16]}}
+
+
+def _buffer_with(points: np.ndarray, **kwargs) -> APTReplayBuffer:
+    obs_space = spaces.Box(-np.inf, np.inf, shape=points.shape[1:], dtype=np.float32)
+    buffer = APTReplayBuffer(16, obs_space, spaces.Box(-1, 1, (1,)), device="cpu", **kwargs)
+    for point in points:
+        # A huge stored reward: it must not reach the sampled batch.
+        buffer.add(point, point + 1, np.zeros(1), np.array([1e6]), np.array([False]), [{}])
+    return buffer
+
+
+def _nearest_by_hand(points: np.ndarray, k: int) -> np.ndarray:
+    distances = np.sqrt(((points[:, None, :] - points[None, :, :]) ** 2).sum(-1))
+    np.fill_diagonal(distances, np.inf)
+    return np.sort(distances, axis=1)[:, :k]
+
+
+@pytest.mark.parametrize(("knn_avg", "knn_rms"), [(True, True), (True, False), (False, True)])
+def test_intrinsic_reward_matches_hand_computation(knn_avg, knn_rms):
+    points = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
+    buffer = _buffer_with(points, knn_k=2, knn_avg=knn_avg, knn_rms=knn_rms)
+    rewards = buffer._get_samples(np.arange(8)).rewards.numpy().ravel()
+
+    nearest = _nearest_by_hand(points.astype(np.float64), 2)
+    if not knn_avg:
+        nearest = nearest[:, -1:]
+    if knn_rms:  # one update of the running RMS from its initial state: the RMS of this batch's distances
+        nearest = nearest / np.sqrt((nearest**2).mean())
+    expected = np.log(1.0 + nearest.mean(axis=1))
+    np.testing.assert_allclose(rewards, expected, rtol=1e-5)
+    assert not np.allclose(rewards, 1e6)
+
+
+def test_intrinsic_reward_rewards_isolated_states():
+    points = np.zeros((8, 2), dtype=np.float32)
+    points[:7] = np.random.default_rng(1).normal(scale=0.01, size=(7, 2))
+    points[7] = [5.0, 5.0]
+    rewards = _buffer_with(points, knn_k=2).intrinsic_reward(th.as_tensor(points)).ravel()
+    assert int(rewards.argmax()) == 7
+
+
+def test_intrinsic_reward_of_identical_states_is_finite():
+    # A buffer of one transition: SB3 samples a batch of copies, every distance and the RMS are 0.
+    points = np.ones((8, 3), dtype=np.float32)
+    rewards = _buffer_with(points, knn_k=2).intrinsic_reward(th.as_tensor(points))
+    assert th.equal(rewards, th.zeros(8, 1))
+
+
+def test_apt_learns_on_pendulum_and_logs():
+    model = APT("MlpPolicy", "Pendulum-v1", seed=0, **TINY).learn(300)
+    assert model.num_timesteps == 300
+    assert isinstance(model.replay_buffer, APTReplayBuffer)
+    assert model.replay_buffer.distance_rms.count > 0
+    assert math.isfinite(model.logger.name_to_value["train/intrinsic_reward"])
+    assert model.replay_buffer.last_intrinsic_rewards.shape == (32, 1)
+
+
+class _ChangedReward(gym.RewardWrapper):
+    def reward(self, reward):
+        return -100.0 * reward + 7.0
+
+
+def _actor_after_training(algo, env, **kwargs) -> list[th.Tensor]:
+    model = algo("MlpPolicy", env, seed=0, **kwargs).learn(300)
+    return [param.detach().clone() for param in model.actor.parameters()]
+
+
+def test_apt_training_ignores_env_rewards():
+    plain = _actor_after_training(APT, gym.make("Pendulum-v1"), **TINY)
+    changed = _actor_after_training(APT, _ChangedReward(gym.make("Pendulum-v1")), **TINY)
+    assert all(th.equal(a, b) for a, b in zip(plain, changed))
+    # The check can fail: SAC itself, which reads the rewards, trains differently.
+    sac_kwargs = {key: value for key, value in TINY.items() if key != "knn_k"}
+    sac_plain = _actor_after_training(SAC, gym.make("Pendulum-v1"), **sac_kwargs)
+    sac_changed = _actor_after_training(SAC, _ChangedReward(gym.make("Pendulum-v1")), **sac_kwargs)
+    assert not all(th.equal(a, b) for a, b in zip(sac_plain, sac_changed))
+
+
+def test_apt_learns_on_urlb_walker():
+    env = gym.make("urlb/walker-pretrain-v0")
+    model = APT("MlpPolicy", env, seed=0, train_freq=2, **TINY).learn(300)
+    stored = model.replay_buffer.rewards[: model.replay_buffer.pos]
+    assert np.all(stored == 0.0)  # the pre-training env is reward-free ...
+    intrinsic = model.replay_buffer.last_intrinsic_rewards
+    assert intrinsic.std() > 0 and th.all(intrinsic > 0)  # ... and APT learns from its own reward
+    env.close()
+
+
+def test_apt_save_load(tmp_path):
+    model = APT("MlpPolicy", "Pendulum-v1", seed=0, **{**TINY, "knn_k": 5}).learn(150)
+    model.save(tmp_path / "apt")
+    loaded = APT.load(tmp_path / "apt", env=gym.make("Pendulum-v1"))
+    assert isinstance(loaded.replay_buffer, APTReplayBuffer) and loaded.replay_buffer.knn_k == 5
+    loaded.learn(150)
+
+
+def test_apt_rejects_bad_settings():
+    with pytest.raises(ValueError, match="exceed knn_k"):
+        APT("MlpPolicy", "Pendulum-v1", batch_size=12, knn_k=12)
+    with pytest.raises(ValueError, match="1-step"):
+        APT("MlpPolicy", "Pendulum-v1", n_steps=3)
+    with pytest.raises(ValueError, match="APTReplayBuffer"):
+        APT("MlpPolicy", "Pendulum-v1", replay_buffer_class=ReplayBuffer)
+
+
+def test_random_policy():
+    space = spaces.Box(-1, 1, (4,))
+    first = [RandomPolicy(space, seed=3).predict(None)[0] for _ in range(2)]
+    np.testing.assert_array_equal(first[0], first[1])
+    policy = RandomPolicy(space, seed=3)
+    actions = np.stack([policy.predict(np.zeros(2))[0] for _ in range(200)])
+    assert actions.shape == (200, 4) and np.all(np.abs(actions) <= 1)
+    assert np.unique(actions[:, 0]).size == 200 and actions.std(axis=0).min() > 0.4  # uniform on [-1, 1]: 0.58
+
+
+def _load_benchmark_script():
+    path = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_urlb.py"
+    spec = importlib.util.spec_from_file_location("benchmark_urlb", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
+    benchmark = _load_benchmark_script()
+    output, plot, cache = tmp_path / "out.json", tmp_path / "out.png", tmp_path / "runs.json"
+    argv = [
+        "--steps", "300", "--eval-points", "1", "--seeds", "0", "--domains", "walker",
+        "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
+        "--semdice-knn-k", "3", "--apt-knn-k", "3",
+        "--output", str(output), "--plot", str(plot), "--cache", str(cache), "--no-progress",
+    ]  # fmt: skip
+    benchmark.main(argv)
+    result = json.loads(output.read_text())
+    assert set(result) == {"config", "walker"}
+    assert set(result["walker"]) == {"semdice", "apt", "random"}
+    for method, data in result["walker"].items():
+        assert data["steps"] == [0, 300]
+        assert len(data["entropy"]) == 2 and all(len(per_seed) == 1 for per_seed in data["entropy"])
+        assert data["final_entropy"] == data["entropy"][-1]
+        assert all(math.isfinite(value) for value in data["final_entropy"])
+    assert result["walker"]["random"]["entropy"][0] == result["walker"]["random"]["entropy"][1]
+    assert plot.stat().st_size > 10_000
+    assert "| walker |" in capsys.readouterr().out
+    runs = json.loads(cache.read_text())
+    assert len(runs) == 3
+    configs = [run["config"]["model"] for key, run in runs.items() if "random" not in key]
+    for shared in ("batch_size", "learning_rate", "learning_starts", "train_freq", "buffer_size"):
+        assert configs[0][shared] == configs[1][shared]
+    assert configs[0]["policy_kwargs"]["net_arch"] == configs[1]["policy_kwargs"]["net_arch"] == [16, 16]
+
+    # Resume: every run is cached, so nothing is trained again and the result is the same.
+    def fail(*args, **kwargs):
+        raise AssertionError("a cached run was run again")
+
+    monkeypatch.setattr(benchmark, "run_one", fail)
+    benchmark.main(argv)
+    assert json.loads(output.read_text())["walker"] == result["walker"]
