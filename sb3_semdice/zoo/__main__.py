@@ -1,0 +1,3 @@
+from sb3_semdice.zoo import main
+
+main()

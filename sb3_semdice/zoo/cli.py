@@ -1,0 +1,196 @@
+"""``semdice-zoo {train,enjoy,record_video}``: rl_zoo3's own scripts, with SEMDICE and the URLB ids registered."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import runpy
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import rl_zoo3.enjoy
+import rl_zoo3.train
+import yaml
+from rl_zoo3.utils import ALGOS
+
+import sb3_semdice
+import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
+from sb3_semdice.semdice import SEMDICE
+from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
+from sb3_semdice.zoo.registration import ALGO, register
+
+PROG = "semdice-zoo"
+USAGE = f"""usage: {PROG} {{train,enjoy,record_video}} [rl_zoo3 arguments]
+
+rl_zoo3's scripts with SEMDICE registered (--algo semdice) and the URLB ids (urlb/<domain>-<task>-v0).
+Each takes rl_zoo3's own arguments: `{PROG} train --help` lists them.
+
+  train         rl_zoo3.train; without -conf it reads sb3-semdice's hyperparams/<algo>.yml
+                (for other algorithms, when that file lacks the environment: rl_zoo3's own).
+                SEMDICE is evaluated (--eval-freq) and tuned (-optimize) by state entropy, not reward.
+                Extra flags: --pretrained PATH (a SEMDICE zip: initialise the SAC/TD3/DDPG actor from it)
+                             --copy-critic     (with --pretrained: also the Q networks' hidden layers)
+  enjoy         rl_zoo3.enjoy
+  record_video  rl_zoo3.record_video (headless: MUJOCO_GL=egl for the URLB ids)
+"""
+TRAIN_FLAGS_HELP = """sb3-semdice's flags (then rl_zoo3's):
+  --pretrained PATH  zip of a pre-trained SEMDICE model: the SAC/TD3/DDPG model is initialised from it
+  --copy-critic      with --pretrained, also copy the hidden layers of SEMDICE's Q networks
+"""
+
+
+def hyperparams_folder() -> Path:
+    """:return: sb3-semdice's hyperparameter folder (the repository's ``hyperparams``, shipped in the package)."""
+    return Path(sb3_semdice.__file__).resolve().parent / "hyperparams"
+
+
+def default_conf_file(algo: str, env_id: str) -> str | None:
+    """
+    The ``-conf`` file for a run that passed none.
+
+    :param algo: ``--algo``
+    :param env_id: ``--env``
+    :return: sb3-semdice's ``<algo>.yml`` if it has settings for ``env_id`` (always for SEMDICE), else
+        ``None`` (rl_zoo3's own file)
+    :raises SystemExit: for SEMDICE when the file is missing
+    """
+    path = hyperparams_folder() / f"{algo}.yml"
+    if algo == ALGO:
+        if not path.is_file():
+            raise SystemExit(
+                f"error: sb3-semdice's hyperparams/{ALGO}.yml is not installed with this package: pass -conf FILE."
+            )
+        return str(path)
+    if not path.is_file():
+        return None
+    entries = yaml.safe_load(path.read_text()) or {}
+    return str(path) if env_id in entries or "default" in entries else None
+
+
+def with_default_conf(argv: Sequence[str]) -> list[str]:
+    """
+    :param argv: rl_zoo3 train arguments
+    :return: the same, with ``-conf`` of :func:`default_conf_file` first when neither ``-conf`` nor ``--conf-file`` is given
+    """
+    if any(arg.startswith(("-conf", "--conf")) for arg in argv):
+        return list(argv)
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    # rl_zoo3's defaults.
+    parser.add_argument("--algo", default="ppo")
+    parser.add_argument("--env", default="CartPole-v1")
+    known, _ = parser.parse_known_args(argv)
+    conf = default_conf_file(known.algo, known.env)
+    return list(argv) if conf is None else ["-conf", conf, *argv]
+
+
+@contextmanager
+def _patched(owner: Any, name: str, value: Any) -> Iterator[None]:
+    original = getattr(owner, name)
+    setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
+
+
+@contextmanager
+def _script_argv(command: str, argv: Sequence[str]) -> Iterator[None]:
+    """rl_zoo3's scripts parse ``sys.argv``; its first entry names the program in their messages."""
+    with _patched(sys, "argv", [f"{PROG} {command}", *argv]):
+        yield
+
+
+class _PlaybackSEMDICE(SEMDICE):
+    """
+    SEMDICE as ``enjoy`` / ``record_video`` load it: with a one-transition replay buffer, which rl_zoo3
+    gives only to the off-policy algorithms it lists itself (otherwise loading allocates the full buffer).
+    """
+
+    @classmethod
+    def load(cls, path: Any, *args: Any, **kwargs: Any) -> SEMDICE:  # type: ignore[override]
+        kwargs.setdefault("buffer_size", 1)
+        return SEMDICE.load(path, *args, **kwargs)
+
+
+@contextmanager
+def _playback() -> Iterator[None]:
+    """rl_zoo3's algorithm table with :class:`_PlaybackSEMDICE` as SEMDICE."""
+    original = ALGOS[ALGO]
+    ALGOS[ALGO] = _PlaybackSEMDICE
+    try:
+        yield
+    finally:
+        ALGOS[ALGO] = original
+
+
+def train(argv: Sequence[str]) -> None:
+    """
+    ``rl_zoo3.train.train`` with :class:`SEMDICEExperimentManager`, sb3-semdice's hyperparameters by default,
+    and the ``--pretrained`` / ``--copy-critic`` flags.
+
+    :param argv: the arguments after ``train``
+    """
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("--pretrained", default=None)
+    parser.add_argument("--copy-critic", action="store_true")
+    ours, rest = parser.parse_known_args(argv)
+    if ours.copy_critic and ours.pretrained is None:
+        raise SystemExit("error: --copy-critic needs --pretrained PATH.")
+    if "-h" in rest or "--help" in rest:
+        print(TRAIN_FLAGS_HELP)
+    else:
+        rest = with_default_conf(rest)
+    # Training never renders; dm-control reads MUJOCO_GL when the first URLB environment is made.
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    manager = functools.partial(SEMDICEExperimentManager, pretrained=ours.pretrained, copy_critic=ours.copy_critic)
+    with _patched(rl_zoo3.train, "ExperimentManager", manager), _script_argv("train", rest):
+        rl_zoo3.train.train()
+
+
+def enjoy(argv: Sequence[str]) -> None:
+    """
+    ``rl_zoo3.enjoy.enjoy``.
+
+    :param argv: the arguments after ``enjoy``
+    """
+    if "--no-render" in argv:
+        os.environ.setdefault("MUJOCO_GL", "disable")
+    with _playback(), _script_argv("enjoy", argv):
+        rl_zoo3.enjoy.enjoy()
+
+
+def record_video(argv: Sequence[str]) -> None:
+    """
+    ``rl_zoo3.record_video``, a script without a function to call: run as ``__main__``.
+
+    :param argv: the arguments after ``record_video``
+    """
+    with _playback(), _script_argv("record_video", argv):
+        runpy.run_module("rl_zoo3.record_video", run_name="__main__")
+
+
+COMMANDS: dict[str, Callable[[Sequence[str]], None]] = {"train": train, "enjoy": enjoy, "record_video": record_video}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """
+    Entry point of ``semdice-zoo`` and ``python -m sb3_semdice.zoo``.
+
+    :param argv: the command line after the program name (default ``sys.argv[1:]``)
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv:
+        print(USAGE, file=sys.stderr)
+        raise SystemExit(2)
+    if argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        raise SystemExit(f"{USAGE}\nerror: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.")
+    register()
+    COMMANDS[command](rest)

@@ -1,0 +1,107 @@
+"""rl_zoo3's ExperimentManager, with SEMDICE measured by state entropy and SAC/TD3 started from a SEMDICE model."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import rl_zoo3.exp_manager
+from rl_zoo3.exp_manager import ExperimentManager
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_semdice.evaluation import EntropyEvalCallback
+from sb3_semdice.finetune import ALGOS as FINETUNE_ALGOS
+from sb3_semdice.finetune import init_from_semdice
+from sb3_semdice.zoo.callbacks import EntropyTrialEvalCallback, entropy_scale, single_env, states_per_evaluation
+from sb3_semdice.zoo.registration import ALGO
+
+
+@contextmanager
+def _entropy_trial_evaluation() -> Iterator[None]:
+    """Have rl_zoo3's ``objective`` build :class:`EntropyTrialEvalCallback` where it builds ``TrialEvalCallback``."""
+    original = rl_zoo3.exp_manager.TrialEvalCallback
+    rl_zoo3.exp_manager.TrialEvalCallback = EntropyTrialEvalCallback  # type: ignore[misc]
+    try:
+        yield
+    finally:
+        rl_zoo3.exp_manager.TrialEvalCallback = original  # type: ignore[misc]
+
+
+class SEMDICEExperimentManager(ExperimentManager):
+    """
+    rl_zoo3's experiment manager with two changes, and none for other algorithms otherwise:
+
+    * SEMDICE is evaluated by the state entropy of its policy, never by reward: ``--eval-freq``
+      runs :class:`~sb3_semdice.evaluation.EntropyEvalCallback` (``eval/state_entropy``, with
+      ``--eval-episodes`` episodes' worth of states), and ``-optimize`` maximises the state entropy
+      (:class:`~sb3_semdice.zoo.callbacks.EntropyTrialEvalCallback`), with optuna pruning as usual.
+    * ``pretrained``: the SAC/TD3/DDPG model rl_zoo3 creates is initialised from a SEMDICE zip with
+      :func:`~sb3_semdice.finetune.init_from_semdice` before training.
+
+    :param args: rl_zoo3's positional arguments (see ``rl_zoo3.exp_manager.ExperimentManager``)
+    :param pretrained: path of a SEMDICE zip to initialise the model from, or ``None``
+    :param copy_critic: also initialise the Q networks' hidden layers from SEMDICE's
+    :param kwargs: rl_zoo3's keyword arguments
+    """
+
+    def __init__(self, *args: Any, pretrained: str | None = None, copy_critic: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.pretrained = pretrained
+        self.copy_critic = copy_critic
+        if pretrained is not None:
+            self._check_pretrained(pretrained)
+        # Recorded in args.yml next to rl_zoo3's own arguments.
+        self.args.pretrained = pretrained
+        self.args.copy_critic = copy_critic
+
+    def _check_pretrained(self, pretrained: str) -> None:
+        problems = []
+        if self.algo not in FINETUNE_ALGOS:
+            problems.append(f"--pretrained initialises one of {', '.join(FINETUNE_ALGOS)}, not --algo {self.algo}.")
+        if self.optimize_hyperparameters:
+            problems.append("--pretrained does not apply to -optimize: tune from scratch, or fine-tune with fixed settings.")
+        if self.continue_training:
+            problems.append("--pretrained and -i/--trained-agent both give the initial weights: pass one of them.")
+        if not (os.path.isfile(pretrained) or os.path.isfile(f"{pretrained}.zip")):
+            problems.append(f"--pretrained {pretrained}: no such file (pass the .zip that SEMDICE training saved).")
+        if problems:
+            raise ValueError("\n".join(problems))
+
+    def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
+        results = super().setup_experiment()
+        if results is not None and self.pretrained is not None:
+            model, _ = results
+            init_from_semdice(model, self.pretrained, copy_critic=self.copy_critic)  # type: ignore[arg-type]
+            print(f"Initialised the {self.algo.upper()} actor from {self.pretrained}")
+        return results
+
+    def create_callbacks(self) -> None:
+        if self.algo != ALGO:
+            super().create_callbacks()
+            return
+        # rl_zoo3's reward EvalCallback is replaced by the entropy evaluation.
+        eval_freq, self.eval_freq = self.eval_freq, -1
+        super().create_callbacks()
+        self.eval_freq = eval_freq
+        if self.eval_freq > 0 and not self.optimize_hyperparameters:
+            env = single_env(self.create_envs(1, eval_env=True))
+            self.callbacks.append(
+                EntropyEvalCallback(
+                    env,
+                    # Counted in env steps of all the training envs, as --eval-freq is.
+                    eval_freq=self.eval_freq,
+                    n_states=states_per_evaluation(env, self.n_eval_episodes),
+                    scale=entropy_scale(env),
+                    verbose=self.verbose,
+                )
+            )
+
+    def hyperparameters_optimization(self) -> None:
+        if self.algo != ALGO:
+            super().hyperparameters_optimization()
+            return
+        # Around the whole study, so that the trials of --n-jobs threads all see the swap.
+        with _entropy_trial_evaluation():
+            super().hyperparameters_optimization()

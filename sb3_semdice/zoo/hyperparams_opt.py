@@ -1,0 +1,65 @@
+"""SEMDICE's search space for rl_zoo3's ``-optimize``, in the shape of ``rl_zoo3.hyperparams_opt``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import optuna
+
+# Hidden width of the actor, the twin critic and the nu/mu state networks (two layers each).
+NET_WIDTHS = (64, 128, 256, 512)
+ENT_COEFS = ("auto", "0.001", "0.01", "0.1")
+
+
+def sample_semdice_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Sample SEMDICE hyperparameters (rl_zoo3's sampler signature).
+
+    Sampled: learning rate, batch size (which is also the particle set of the k-NN density),
+    discount, env steps per update (``train_freq``; ``gradient_steps`` stays as configured),
+    the f-divergence and its weight ``alpha``, ``knn_k``, the entropy bonus and the network width.
+    ``policy_kwargs`` is replaced as a whole, as rl_zoo3's own samplers do.
+
+    :param trial: the optuna trial
+    :param n_actions: size of the action space (unused)
+    :param n_envs: number of parallel environments (unused)
+    :param additional_args: rl_zoo3's extra arguments (unused: SEMDICE has no HER variant)
+    :return: keyword arguments of ``SEMDICE``
+    """
+    one_minus_gamma = trial.suggest_float("one_minus_gamma", 1e-3, 0.05, log=True)
+    # From 2**6 = 64 to 2**10 = 1024 (the paper's size): always above the largest knn_k.
+    batch_size_pow = trial.suggest_int("batch_size_pow", 6, 10)
+    trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
+    trial.suggest_int("train_freq", 1, 4)
+    trial.suggest_float("alpha", 0.05, 5.0, log=True)
+    trial.suggest_categorical("f_divergence", ["soft_chisq", "chisq", "kl"])
+    trial.suggest_int("knn_k", 3, 12)
+    trial.suggest_categorical("ent_coef", list(ENT_COEFS))
+    trial.suggest_categorical("net_width", list(NET_WIDTHS))
+
+    trial.set_user_attr("gamma", 1 - one_minus_gamma)
+    trial.set_user_attr("batch_size", 2**batch_size_pow)
+    return convert_semdice_params(trial.params)
+
+
+def convert_semdice_params(params: dict[str, Any]) -> dict[str, Any]:
+    """
+    Turn the values :func:`sample_semdice_params` draws into SEMDICE's arguments; rl_zoo3 also
+    calls it when ``--trial-id`` loads a trial from a study.
+
+    :param params: a trial's ``params``
+    :return: keyword arguments of ``SEMDICE``
+    """
+    width = params["net_width"]
+    ent_coef = params["ent_coef"]
+    return {
+        "learning_rate": params["learning_rate"],
+        "batch_size": 2 ** params["batch_size_pow"],
+        "gamma": 1 - params["one_minus_gamma"],
+        "train_freq": params["train_freq"],
+        "alpha": params["alpha"],
+        "f_divergence": params["f_divergence"],
+        "knn_k": params["knn_k"],
+        "ent_coef": ent_coef if ent_coef.startswith("auto") else float(ent_coef),
+        "policy_kwargs": {"net_arch": [width, width], "state_net_arch": [width, width]},
+    }
