@@ -25,7 +25,7 @@ SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 
 INITIAL_STATE_MODES = ("data", "p0")
 
-# What each update records, in order; the first entries are the losses checked for NaN/inf.
+# What each update records; the losses come first and are checked for NaN/inf.
 _LOSS_TERMS = {
     "dual_loss": "dual loss",
     "initial_state_term": "dual loss's initial-state term",
@@ -405,25 +405,24 @@ class SEMDICE(OffPolicyAlgorithm):
             alpha_loss.backward()
             self.alpha_optimizer.step()
 
-        return th.stack(
-            [
-                dual_loss.detach(),
-                initial_state_term.detach(),
-                divergence_term.detach(),
-                log_partition_term.detach(),
-                q_loss.detach(),  # type: ignore[union-attr]
-                actor_loss.detach(),
-                e.detach().mean(),
-                w.mean(),
-                (w == 0).float().mean(),
-                f_of_w,
-                entropy_estimate,
-                log_density.mean(),
-                log_density.std(),
-                ent_coef,
-                alpha,
-            ]
+        statistics = dict(
+            dual_loss=dual_loss,
+            initial_state_term=initial_state_term,
+            divergence_term=divergence_term,
+            log_partition_term=log_partition_term,
+            q_loss=q_loss,
+            actor_loss=actor_loss,
+            mean_e=e.mean(),
+            mean_w=w.mean(),
+            zero_w_fraction=(w == 0).float().mean(),
+            f_divergence=f_of_w,
+            entropy_estimate=entropy_estimate,
+            log_density_mean=log_density.mean(),
+            log_density_std=log_density.std(),
+            ent_coef=ent_coef,
+            alpha=alpha,
         )
+        return th.stack([statistics[name].detach() for name in _RECORDED])
 
     def _gradient_penalties(self, obs: PyTorchObs) -> th.Tensor:
         penalty = th.zeros((), device=self.device)
