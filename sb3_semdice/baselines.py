@@ -113,7 +113,7 @@ class APTReplayBuffer(ReplayBuffer):
             distances = distances[:, -1:]
         if self.knn_rms:
             self.distance_rms.update(distances)
-            # The floor keeps a batch of identical states (a buffer of one transition) at reward log(c), not NaN.
+            # RunningRMS.rms is floored: a batch of identical states gets reward log(c), not NaN.
             distances = distances / self.distance_rms.rms
         return th.log(self.reward_offset + distances.mean(dim=1, keepdim=True))
 
