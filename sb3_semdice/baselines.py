@@ -21,7 +21,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_semdice.common.density import RunningRMS, knn_distances
+from sb3_semdice.common.density import RunningRMS, RunningStd, knn_distances
 
 
 class APTReplayBuffer(ReplayBuffer):
@@ -58,6 +58,8 @@ class APTReplayBuffer(ReplayBuffer):
         use the distance to the ``knn_k``-th only.
     :param knn_rms: Divide the distances by their running RMS (URLB's default).
     :param reward_offset: The c in log(c + distance) (URLB's APT: 1).
+    :param knn_standardize: Divide each observation dimension by its running standard deviation
+        before the k-NN search (as SEMDICE's ``knn_standardize``); URLB's APT does not.
     """
 
     def __init__(
@@ -73,6 +75,7 @@ class APTReplayBuffer(ReplayBuffer):
         knn_avg: bool = True,
         knn_rms: bool = True,
         reward_offset: float = 1.0,
+        knn_standardize: bool = False,
     ):
         if not isinstance(observation_space, spaces.Box):
             raise ValueError(
@@ -96,7 +99,9 @@ class APTReplayBuffer(ReplayBuffer):
         self.knn_avg = knn_avg
         self.knn_rms = knn_rms
         self.reward_offset = reward_offset
+        self.knn_standardize = knn_standardize
         self.distance_rms = RunningRMS().to(self.device)
+        self.observation_std = RunningStd(int(np.prod(observation_space.shape))).to(self.device)
         self.last_intrinsic_rewards: th.Tensor | None = None
 
     @th.no_grad()
@@ -108,7 +113,11 @@ class APTReplayBuffer(ReplayBuffer):
         :param observations: A batch of observations, shape [B, *obs_shape], B > ``knn_k``.
         :return: The rewards, shape [B, 1].
         """
-        distances = knn_distances(observations.flatten(start_dim=1).float(), self.knn_k)
+        flat_observations = observations.flatten(start_dim=1).float()
+        if self.knn_standardize:
+            self.observation_std.update(flat_observations)
+            flat_observations = flat_observations / self.observation_std.std
+        distances = knn_distances(flat_observations, self.knn_k)
         if not self.knn_avg:
             distances = distances[:, -1:]
         if self.knn_rms:
@@ -140,6 +149,7 @@ class APT(SAC):
     :param knn_avg: Average over the ``knn_k`` neighbours (True) or use the ``knn_k``-th only.
     :param knn_rms: Normalise the distances by their running RMS.
     :param reward_offset: The c in log(c + distance).
+    :param knn_standardize: Standardise each observation dimension before the k-NN search.
     :param kwargs: Keyword arguments of ``SAC``.
     """
 
@@ -153,6 +163,7 @@ class APT(SAC):
         knn_avg: bool = True,
         knn_rms: bool = True,
         reward_offset: float = 1.0,
+        knn_standardize: bool = False,
         **kwargs: Any,
     ):
         replay_buffer_class = kwargs.pop("replay_buffer_class", None) or APTReplayBuffer
@@ -168,6 +179,7 @@ class APT(SAC):
             "knn_avg": knn_avg,
             "knn_rms": knn_rms,
             "reward_offset": reward_offset,
+            "knn_standardize": knn_standardize,
             **(kwargs.pop("replay_buffer_kwargs", None) or {}),
         }
         super().__init__(

@@ -10,6 +10,7 @@ not change, so it is measured once per seed and its curve is flat.
 
 Each finished run (domain, method, seed, configuration) is cached in ``--cache`` at once, so an
 interrupted benchmark resumes where it stopped and a re-run with the same flags only re-plots.
+Processes running different domains or methods may share one cache (each re-reads it before writing).
 
 Outputs:
 
@@ -86,6 +87,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--semdice-knn-k", type=int, default=6, help="SEMDICE's in-batch k-NN density k")
     parser.add_argument("--semdice-ent-coef", default="auto", help="SEMDICE's actor entropy coefficient: a float or 'auto'")
     parser.add_argument("--initial-state", choices=("data", "p0"), default="data", help="SEMDICE's initial-state term")
+    parser.add_argument(
+        "--knn-standardize",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SEMDICE's k-NN density on per-dimension standardised observations",
+    )
     parser.add_argument("--semdice-kwargs", type=json.loads, default={}, help="further SEMDICE keywords, as JSON")
     # APT.
     parser.add_argument("--apt-knn-k", type=int, default=12, help="APT's k nearest neighbours")
@@ -97,6 +104,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--plot", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain.png")
     parser.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain_runs.json", help="per-run results")
     parser.add_argument("--rerun", action="store_true", help="ignore cached runs (and overwrite them)")
+    parser.add_argument(
+        "--save-models", type=Path, default=None, help="folder for each trained model, <domain>_<method>_seed<seed>.zip"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if args.eval_points < 1 or args.steps % args.eval_points:
@@ -136,6 +146,7 @@ def method_config(args: argparse.Namespace, method: str) -> dict[str, Any]:
             "knn_k": args.semdice_knn_k,
             "ent_coef": ent_coef,
             "initial_state": args.initial_state,
+            "knn_standardize": args.knn_standardize,
             "policy_kwargs": {"net_arch": args.net_arch, "state_net_arch": args.net_arch},
             **args.semdice_kwargs,
         }
@@ -212,6 +223,8 @@ def run_one(
             entropies.append(state_entropy(model, eval_env, **measure))
             eval_seconds += time.perf_counter() - start
             progress.set_postfix_str(f"{domain}/{method}/seed{seed} step {step}: H={entropies[-1]:.2f}")
+        if args.save_models is not None:
+            model.save(args.save_models / f"{domain}_{method}_seed{seed}.zip")
     finally:
         env.close()
         eval_env.close()
@@ -233,7 +246,7 @@ def load_cache(path: Path) -> dict[str, Any]:
 def save_json(path: Path, data: dict[str, Any]) -> None:
     """Write through a temporary file, so an interruption never leaves a truncated file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp = path.with_suffix(f"{path.suffix}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(data, indent=1) + "\n")
     tmp.replace(path)
 
@@ -294,6 +307,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.threads is not None:
         th.set_num_threads(args.threads)
     cache = load_cache(args.cache)
+    if args.save_models is not None:
+        args.save_models.mkdir(parents=True, exist_ok=True)
     plan = []
     for domain in args.domains:
         for method in args.methods:
@@ -306,7 +321,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"{len(plan)} runs, {len(plan) - len(todo)} cached in {args.cache}, {len(todo)} to run.")
     with tqdm(total=args.steps * len(todo), unit="step", disable=args.no_progress, file=sys.stdout) as progress:
         for domain, method, seed, config, key, _ in todo:
-            cache[key] = run_one(domain, method, seed, args, config, progress)
+            result = run_one(domain, method, seed, args, config, progress)
+            # Re-read before writing: benchmarks of other domains or methods may share this cache.
+            cache = {**load_cache(args.cache), key: result}
             save_json(args.cache, cache)
 
     runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = {}

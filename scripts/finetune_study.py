@@ -8,7 +8,8 @@ with the same networks, hyperparameters, seed and budget (``--finetune-steps``).
 
 Finished runs are cached in ``<cache-dir>/<fingerprint>/`` (the pre-trained zips and ``runs.json``),
 where the fingerprint hashes the settings that a run's result depends on: a re-run skips them, so an
-interrupted study resumes, and more seeds or tasks add to the same cache.
+interrupted study resumes, and more seeds or tasks add to the same cache. ``--pretrained-dir`` fine-tunes
+the SEMDICE models that ``scripts/benchmark_urlb.py --save-models`` saved, instead of pre-training.
 
 Usage (CPU-sized defaults; URLB's budget is ``--pretrain-steps 2000000 --finetune-steps 100000``)::
 
@@ -21,6 +22,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +36,7 @@ from stable_baselines3 import SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback  # noqa: E402
 from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
+from stable_baselines3.common.save_util import load_from_zip_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from sb3_semdice import SEMDICE  # noqa: E402
@@ -89,13 +92,15 @@ class RunCache:
         return self.entries[key]
 
     def __setitem__(self, key: str, value: Any) -> None:
-        self.entries[key] = value
+        # Re-read first: a study of another domain may run beside this one on the same cache.
+        on_disk = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.entries = {**self.entries, **on_disk, key: value}
         _write_json(self.path, self.entries)
 
 
 def _write_json(path: Path, data: Any) -> None:
     # Written aside and renamed, so that an interruption never leaves half a file.
-    partial = path.with_name(path.name + ".partial")
+    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
     partial.write_text(json.dumps(data, indent=1))
     os.replace(partial, path)
 
@@ -149,6 +154,28 @@ def pretrain(domain: str, seed: int, args: argparse.Namespace, path: Path, progr
     os.replace(partial, path)
     env.close()
     return time.perf_counter() - start
+
+
+def adopt_pretrained(args: argparse.Namespace, folder: Path) -> None:
+    """
+    Put the models of ``--pretrained-dir`` (``scripts/benchmark_urlb.py --save-models``'s
+    ``<domain>_semdice_seed<seed>.zip``) where the study looks for its pre-trained models, so that
+    nothing is pre-trained again.
+    """
+    for domain in args.domains:
+        for seed in args.seeds:
+            source = args.pretrained_dir / f"{domain}_semdice_seed{seed}.zip"
+            if not source.exists():
+                raise SystemExit(f"error: --pretrained-dir has no {source.name}; pre-train it or drop --pretrained-dir.")
+            steps = int(load_from_zip_file(source, device="cpu", load_data=True)[0]["num_timesteps"])
+            if steps != args.pretrain_steps:
+                raise SystemExit(
+                    f"error: {source} was pre-trained for {steps} steps, not --pretrain-steps {args.pretrain_steps}: "
+                    f"pass --pretrain-steps {steps}."
+                )
+            target = pretrained_path(folder, domain, seed)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(source, target)
 
 
 def finetune(
@@ -322,6 +349,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--tasks", nargs="+", help="task names to run (default: every task of each domain)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--pretrain-steps", type=int, default=50_000, help="SEMDICE env steps per domain and seed")
+    parser.add_argument(
+        "--pretrained-dir",
+        type=Path,
+        default=None,
+        help="fine-tune the SEMDICE models saved by scripts/benchmark_urlb.py --save-models instead of pre-training",
+    )
     parser.add_argument("--finetune-steps", type=int, default=50_000, help="SAC env steps per task and seed")
     parser.add_argument("--net-width", type=int, default=256, help="width of the two hidden layers of every network")
     parser.add_argument("--batch-size", type=int, default=256)
@@ -350,9 +383,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     os.environ.setdefault("MUJOCO_GL", "disable")
     pairs = study_tasks(args)
     settings = {name: getattr(args, name) for name in RUN_SETTINGS}
+    if args.pretrained_dir is not None:
+        settings["pretrained_dir"] = str(args.pretrained_dir.resolve())
     folder = args.cache_dir / hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
     folder.mkdir(parents=True, exist_ok=True)
     _write_json(folder / "settings.json", settings)
+    if args.pretrained_dir is not None:
+        adopt_pretrained(args, folder)
 
     cache = run_study(args, pairs, folder)
     runs = [cache[run_key(d, t, init, seed)] for d, t in pairs for seed in args.seeds for init in INITS]

@@ -52,6 +52,15 @@ def test_intrinsic_reward_matches_hand_computation(knn_avg, knn_rms):
     assert not np.allclose(rewards, 1e6)
 
 
+def test_standardized_intrinsic_reward_matches_hand_computation():
+    points = np.random.default_rng(2).normal(size=(8, 3)) * np.array([1.0, 30.0, 0.1])
+    points = points.astype(np.float32)
+    rewards = _buffer_with(points, knn_k=2, knn_rms=False, knn_standardize=True).intrinsic_reward(th.as_tensor(points))
+    standardized = points.astype(np.float64) / points.astype(np.float64).std(axis=0)
+    expected = np.log(1.0 + _nearest_by_hand(standardized, 2).mean(axis=1))
+    np.testing.assert_allclose(rewards.numpy().ravel(), expected, rtol=1e-4)
+
+
 def test_intrinsic_reward_rewards_isolated_states():
     points = np.zeros((8, 2), dtype=np.float32)
     points[:7] = np.random.default_rng(1).normal(scale=0.01, size=(7, 2))
@@ -151,7 +160,9 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
         "--semdice-knn-k", "3", "--apt-knn-k", "3",
         "--output", str(output), "--plot", str(plot), "--cache", str(cache), "--no-progress",
     ]  # fmt: skip
-    benchmark.main(argv)
+    benchmark.main([*argv, "--save-models", str(tmp_path / "models")])
+    saved = sorted(path.name for path in (tmp_path / "models").iterdir())
+    assert saved == ["walker_apt_seed0.zip", "walker_semdice_seed0.zip"]
     result = json.loads(output.read_text())
     assert set(result) == {"config", "walker"}
     assert set(result["walker"]) == {"semdice", "apt", "random"}
@@ -177,3 +188,43 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(benchmark, "run_one", fail)
     benchmark.main(argv)
     assert json.loads(output.read_text())["walker"] == result["walker"]
+
+
+def test_benchmark_processes_can_share_one_cache(tmp_path):
+    benchmark = _load_benchmark_script()
+    cache = tmp_path / "runs.json"
+    real_run_one = benchmark.run_one
+
+    def run_one_while_another_process_writes(*args, **kwargs):
+        benchmark.save_json(cache, {**benchmark.load_cache(cache), "quadruped/apt/seed0/other": {"entropy": [1.0]}})
+        return real_run_one(*args, **kwargs)
+
+    benchmark.run_one = run_one_while_another_process_writes
+    benchmark.main([
+        "--steps", "100", "--eval-points", "1", "--seeds", "0", "--domains", "walker", "--methods", "random",
+        "--n-states", "50", "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"),
+        "--cache", str(cache), "--no-progress",
+    ])  # fmt: skip
+    keys = set(json.loads(cache.read_text()))
+    assert "quadruped/apt/seed0/other" in keys and any(key.startswith("walker/random/seed0/") for key in keys)
+
+
+def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
+    path = Path(__file__).resolve().parents[1] / "scripts" / "summarize_ablations.py"
+    spec = importlib.util.spec_from_file_location("summarize_ablations", path)
+    summary = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(summary)
+    folder = tmp_path / "ablations"
+    folder.mkdir()
+    curve = {"steps": [0, 50, 100], "entropy": [[10.0], [12.0], [11.0]]}
+    config = {"domains": ["walker"], "steps": 100, "learning_starts": 40, "alpha": "2.0", "semdice_kwargs": {"knn_dim": 3}}
+    (folder / "walker_named_wrongly.json").write_text(json.dumps({"config": config, "walker": {"semdice": curve}}))
+    rows = summary.main(["--folder", str(folder), "--plot", str(tmp_path / "ablations.png")])
+    assert rows == [
+        {
+            "domain": "walker", "method": "semdice", "setting": "alpha=2.0, knn_dim=3", "steps": 100,
+            "untrained": 10.0, "final": 11.0, "best": 12.0, "file": str(folder / "walker_named_wrongly.json"),
+        }
+    ]  # fmt: skip
+    assert "| walker | semdice | alpha=2.0, knn_dim=3 | 100 | 11.0 | 12.0 | 10.0 |" in capsys.readouterr().out
+    assert (tmp_path / "ablations.png").stat().st_size > 5_000

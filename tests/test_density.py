@@ -5,9 +5,12 @@ import pytest
 import torch as th
 
 from sb3_semdice.common.density import (
+    RunningMean,
     RunningRMS,
+    RunningStd,
     knn_distances,
     knn_log_density,
+    inverse_intrinsic_dimension,
     kozachenko_leonenko_entropy,
     log_unit_ball_volume,
 )
@@ -75,7 +78,7 @@ def test_running_rms_matches_numpy():
         rms.update(batch)
     expected = np.sqrt(np.mean(np.concatenate([v.numpy() for v in values]) ** 2))
     assert float(rms.rms) == pytest.approx(expected, rel=1e-5)
-    assert "mean_square" in rms.state_dict()
+    assert {"mean", "count"} <= set(rms.state_dict())
 
 
 def test_running_rms_stays_positive_on_duplicate_points():
@@ -85,3 +88,43 @@ def test_running_rms_stays_positive_on_duplicate_points():
     points = th.zeros(8, 3)
     log_density = knn_log_density(knn_distances(points, 2).mean(dim=1), 3, scale=rms.rms)
     assert th.isfinite(log_density).all()
+
+
+def test_running_std_matches_numpy_over_batches():
+    std = RunningStd(3)
+    generator = th.Generator().manual_seed(0)
+    data = th.randn(1000, 3, generator=generator) * th.tensor([1.0, 50.0, 0.01]) + th.tensor([2.0, -7.0, 0.5])
+    for batch in data.split(137):
+        std.update(batch)
+    np.testing.assert_allclose(std.std.numpy(), data.numpy().std(axis=0), rtol=1e-4)
+    np.testing.assert_allclose(std.mean.numpy(), data.numpy().mean(axis=0), rtol=1e-4, atol=1e-5)
+    assert {"mean", "var", "count"} <= set(std.state_dict())
+
+
+def test_running_std_is_floored_on_constant_dimensions():
+    std = RunningStd(2)
+    std.update(th.tensor([[1.0, 3.0], [2.0, 3.0]]))
+    assert float(std.std[1]) > 0
+    assert th.isfinite(th.tensor([[1.0, 3.0]]) / std.std).all()
+
+
+@pytest.mark.parametrize("dim", [2, 5])
+def test_intrinsic_dimension_of_a_flat_manifold_in_more_coordinates(dim):
+    generator = th.Generator().manual_seed(dim)
+    embedded = th.zeros(3000, 12)
+    embedded[:, :dim] = th.rand(3000, dim, generator=generator)
+    estimate = 1.0 / float(inverse_intrinsic_dimension(knn_distances(embedded, 10)))
+    assert estimate == pytest.approx(dim, rel=0.15)
+
+
+def test_intrinsic_dimension_needs_two_neighbours():
+    with pytest.raises(ValueError, match="at least 2 neighbours"):
+        inverse_intrinsic_dimension(th.ones(5, 1))
+
+
+def test_running_mean_matches_numpy():
+    running = RunningMean()
+    values = [th.rand(17) * 3, th.rand(5) - 2, th.rand(40)]
+    for batch in values:
+        running.update(batch)
+    assert float(running.mean) == pytest.approx(float(th.cat(values).mean()), rel=1e-5)

@@ -306,3 +306,39 @@ def test_study_runs_and_resumes(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(study, "pretrain", no_training)
     monkeypatch.setattr(study, "finetune", no_training)
     assert study.main(argv)["runs"] == results["runs"]
+
+
+def test_study_fine_tunes_models_from_the_pretraining_benchmark(tmp_path, monkeypatch):
+    study = _load_study()
+    models = tmp_path / "models"
+    models.mkdir()
+    pretrained = SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", learning_starts=100, batch_size=32,
+                         policy_kwargs=dict(net_arch=[16, 16], state_net_arch=[16, 16]), seed=0)  # fmt: skip
+    pretrained.learn(150).save(models / "walker_semdice_seed0.zip")
+    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrained-dir", str(models)]
+    argv += ["--finetune-steps", "150", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
+    argv += ["--eval-points", "1", "--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
+    argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache")]
+
+    with pytest.raises(SystemExit, match="pass --pretrain-steps 150"):
+        study.main(argv)
+
+    def no_pretraining(*args, **kwargs):
+        raise AssertionError("the study pre-trained although --pretrained-dir holds the model")
+
+    monkeypatch.setattr(study, "pretrain", no_pretraining)
+    results = study.main([*argv, "--pretrain-steps", "150"])
+    assert {run["init"] for run in results["runs"]} == {"scratch", "semdice"}
+    assert results["config"]["pretrained_dir"] == str(models.resolve())
+    with pytest.raises(SystemExit, match="has no walker_semdice_seed1.zip"):
+        study.main([*argv, "--pretrain-steps", "150", "--seeds", "1"])
+
+
+def test_study_cache_keeps_the_runs_of_a_study_beside_it(tmp_path):
+    study = _load_study()
+    walker, quadruped = study.RunCache(tmp_path), study.RunCache(tmp_path)
+    walker["walker/stand/scratch/seed0"] = {"final_return": 1.0}
+    quadruped["quadruped/walk/scratch/seed0"] = {"final_return": 2.0}
+    walker["walker/stand/semdice/seed0"] = {"final_return": 3.0}
+    both = study.RunCache(tmp_path)
+    assert {"walker/stand/scratch/seed0", "quadruped/walk/scratch/seed0", "walker/stand/semdice/seed0"} <= set(both.entries)

@@ -99,6 +99,53 @@ def test_same_seed_gives_identical_parameters():
     assert not th.equal(_parameters(first), _parameters(other))
 
 
+@pytest.mark.parametrize("knn_standardize", [True, False])
+def test_knn_standardize_makes_the_density_blind_to_each_dimension_scale(knn_standardize):
+    observations = th.as_tensor(np.random.default_rng(0).normal(size=(256, 3)), dtype=th.float32)
+    stretched = observations * th.tensor([1.0, 100.0, 0.01])
+    log_densities = []
+    for batch in (observations, stretched):
+        model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_standardize=knn_standardize, **TINY)
+        log_densities.append(model._log_density(batch)[0])
+    if knn_standardize:
+        th.testing.assert_close(log_densities[0], log_densities[1], atol=1e-3, rtol=1e-4)
+    else:
+        assert not th.allclose(log_densities[0], log_densities[1], atol=0.1)
+
+
+@pytest.mark.parametrize(("knn_dim", "expected"), [("observation", 3.0), (2, 2.0)])
+def test_knn_dim_sets_the_density_exponent(knn_dim, expected):
+    observations = th.as_tensor(np.random.default_rng(0).normal(size=(256, 3)), dtype=th.float32)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=knn_dim, **TINY)
+    log_density, dim = model._log_density(observations)
+    assert float(dim) == expected
+    reference = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=1, **TINY)._log_density(observations)[0]
+    th.testing.assert_close(log_density, expected * reference)
+
+
+def test_knn_dim_intrinsic_finds_a_plane_in_three_dimensions(tmp_path):
+    generator = np.random.default_rng(0)
+    plane = np.zeros((256, 3))
+    plane[:, :2] = generator.uniform(-1, 1, size=(256, 2))
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim="intrinsic", **TINY)
+    _, dim = model._log_density(th.as_tensor(plane, dtype=th.float32))
+    assert 1.6 < float(dim) < 2.4
+    model.learn(100)
+    assert "train/density_dim" in model.logger.name_to_value
+    model.save(tmp_path / "semdice.zip")
+    loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
+    th.testing.assert_close(loaded.policy.inverse_intrinsic_dim.mean, model.policy.inverse_intrinsic_dim.mean)
+
+
+def test_knn_standardize_learns_and_is_saved(tmp_path):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_standardize=True, **TINY).learn(128)
+    assert float(model.policy.observation_std.count) == (128 - 64) * 32
+    model.save(tmp_path / "semdice.zip")
+    loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
+    assert loaded.knn_standardize
+    th.testing.assert_close(loaded.policy.observation_std.std, model.policy.observation_std.std)
+
+
 def test_save_load_gives_the_same_actions(tmp_path):
     model = SEMDICE("MlpPolicy", "Pendulum-v1", alpha="auto", ent_coef=0.1, **TINY).learn(128)
     model.save(tmp_path / "semdice.zip")
@@ -182,6 +229,9 @@ def test_discrete_action_spaces_are_refused(action_space):
         (dict(f_divergence="hellinger"), "Unknown f_divergence 'hellinger'"),
         (dict(batch_size=6, knn_k=6), "batch_size=6 must exceed knn_k=6"),
         (dict(initial_state="uniform"), "initial_state='uniform'"),
+        (dict(knn_dim="manifold"), "knn_dim='manifold' is not one of"),
+        (dict(knn_dim=0), "knn_dim must be 'observation' or 'intrinsic' or a positive int, got 0"),
+        (dict(knn_dim="intrinsic", knn_k=1), "set knn_k >= 2"),
     ],
 )
 def test_bad_arguments_get_clear_errors(kwargs, message):

@@ -40,7 +40,7 @@ def knn_distances(points: th.Tensor, k: int, reference: th.Tensor | None = None,
     return nearest[:, 1:] if leave_one_out else nearest
 
 
-def knn_log_density(mean_distances: th.Tensor, dim: int, scale: th.Tensor | float = 1.0, shift: float = 1e-6) -> th.Tensor:
+def knn_log_density(mean_distances: th.Tensor, dim: th.Tensor | float, scale: th.Tensor | float = 1.0, shift: float = 1e-6) -> th.Tensor:
     """
     Particle log-density, up to an additive constant: ``-dim * log(shift + r / scale)``.
 
@@ -48,7 +48,7 @@ def knn_log_density(mean_distances: th.Tensor, dim: int, scale: th.Tensor | floa
     neighbours; ``scale`` (a running RMS of r) makes ``shift`` a relative floor.
 
     :param mean_distances: Mean distance to the k nearest neighbours, shape [N].
-    :param dim: Dimension of the space the distances live in.
+    :param dim: Dimension of the space the distances live in (or of the manifold the points fill).
     :param scale: Distance scale.
     :param shift: Floor that keeps the log finite for duplicated points.
     :return: log-density estimates, shape [N].
@@ -80,31 +80,102 @@ def kozachenko_leonenko_entropy(points: th.Tensor, k: int = 12) -> float:
     return float(digamma(n_t) - digamma(k_t) + log_unit_ball_volume(dim) + dim * th.log(kth).mean())
 
 
-class RunningRMS(nn.Module):
+def inverse_intrinsic_dimension(distances: th.Tensor) -> th.Tensor:
     """
-    Running root-mean-square of a stream of non-negative values, kept on the device.
+    Levina & Bickel's (2004) maximum-likelihood estimate of 1 / (the intrinsic dimension), averaged
+    over the sample: mean_i 1/(k-1) sum_{j<k} log(r_k(i) / r_j(i)). Pooling the inverse, not m itself,
+    is MacKay & Ghahramani's correction; it also pools across batches.
 
-    It lives in the policy's state dict, so a saved model resumes with its scale, and it
-    is updated without a host synchronisation.
+    Observations often fill a manifold of far fewer dimensions than they have coordinates
+    (quadruped's 78 numbers move with ~16 degrees of freedom at batch scale); a k-NN density then
+    scales as r^-m with m that intrinsic dimension, not the coordinate count.
+
+    :param distances: Sorted distances to the k >= 2 nearest neighbours, shape [N, k] (``knn_distances``).
+    :return: The estimate of 1/m, a scalar tensor.
+    """
+    if distances.shape[1] < 2:
+        raise ValueError("The intrinsic dimension needs the distances to at least 2 neighbours.")
+    floored = distances.clamp(min=1e-12)
+    return th.log(floored[:, -1:] / floored[:, :-1]).mean()
+
+
+class RunningMean(nn.Module):
+    """
+    Running mean of a stream of values, kept on the device.
+
+    It lives in the policy's state dict, so a saved model resumes with it, and it is
+    updated without a host synchronisation.
+
+    :param initial: The value before the first update.
     """
 
-    mean_square: th.Tensor
+    mean: th.Tensor
     count: th.Tensor
 
-    def __init__(self) -> None:
+    def __init__(self, initial: float = 0.0) -> None:
         super().__init__()
-        self.register_buffer("mean_square", th.ones(()))
+        self.register_buffer("mean", th.full((), float(initial)))
         self.register_buffer("count", th.zeros(()))
 
     @th.no_grad()
     def update(self, values: th.Tensor) -> None:
-        """Fold a batch of values into the running mean of squares."""
-        batch_count = values.numel()
-        total = self.count + batch_count
-        self.mean_square.mul_(self.count / total).add_(values.pow(2).sum() / total)
+        """Fold a batch of values into the running mean."""
+        total = self.count + values.numel()
+        self.mean.mul_(self.count / total).add_(values.sum() / total)
         self.count.copy_(total)
+
+
+class RunningRMS(RunningMean):
+    """Running root-mean-square of a stream of non-negative values (a running mean of their squares)."""
+
+    def __init__(self) -> None:
+        super().__init__(initial=1.0)
+
+    def update(self, values: th.Tensor) -> None:
+        """Fold a batch of values into the running mean of squares."""
+        super().update(values.pow(2))
 
     @property
     def rms(self) -> th.Tensor:
         """The running RMS, floored so that dividing by it stays finite when every value so far was 0."""
-        return self.mean_square.sqrt().clamp(min=_MIN_RMS)
+        return self.mean.sqrt().clamp(min=_MIN_RMS)
+
+
+class RunningStd(nn.Module):
+    """
+    Running per-dimension standard deviation of a stream of vectors, kept on the device
+    (Chan et al.'s parallel update of mean and variance, no host synchronisation).
+
+    Dividing by it before a k-NN search weighs every dimension alike, instead of letting the
+    dimensions with the largest raw spread (joint velocities, say) decide every distance.
+
+    :param dim: Size of the vectors.
+    """
+
+    mean: th.Tensor
+    var: th.Tensor
+    count: th.Tensor
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", th.zeros(dim))
+        self.register_buffer("var", th.ones(dim))
+        self.register_buffer("count", th.zeros(()))
+
+    @th.no_grad()
+    def update(self, values: th.Tensor) -> None:
+        """Fold a batch of vectors, shape [N, dim], into the running mean and variance."""
+        batch_count = values.shape[0]
+        batch_mean = values.mean(dim=0)
+        batch_var = values.var(dim=0, unbiased=False)
+        total = self.count + batch_count
+        delta = batch_mean - self.mean
+        between_batches = delta.pow(2) * (self.count * batch_count / total**2)
+        self.var.mul_(self.count / total).add_(batch_var * (batch_count / total) + between_batches)
+        self.mean.add_(delta * (batch_count / total))
+        self.count.copy_(total)
+
+    @property
+    def std(self) -> th.Tensor:
+        """The running standard deviation, floored so that constant dimensions do not divide by 0."""
+        return self.var.sqrt().clamp(min=_MIN_RMS)

@@ -18,7 +18,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-from sb3_semdice.common.density import RunningRMS
+from sb3_semdice.common.density import RunningMean, RunningRMS, RunningStd
 from sb3_semdice.common.torch_layers import FlattenDictExtractor
 
 
@@ -141,6 +141,8 @@ class SEMDICEPolicy(SACPolicy):
             else FlattenExtractor(observation_space)
         )
         self.distance_rms = RunningRMS()
+        self.observation_std = RunningStd(self.observation_flattener.features_dim)
+        self.inverse_intrinsic_dim = RunningMean()
 
     def _build(self, lr_schedule: Schedule) -> None:
         # SAC's target critic has no use here: the Q target mu(s) + gamma nu(s') is built from nu and mu.

@@ -17,13 +17,14 @@ from stable_baselines3.sac.policies import Actor
 from torch.nn import functional as F
 
 from sb3_semdice.common.buffers import DICEReplayBuffer, DictDICEReplayBuffer, _EpisodeStartTracker
-from sb3_semdice.common.density import knn_distances, knn_log_density
+from sb3_semdice.common.density import inverse_intrinsic_dimension, knn_distances, knn_log_density
 from sb3_semdice.common.divergences import get_f_divergence
 from sb3_semdice.semdice.policies import MlpPolicy, MultiInputPolicy, SEMDICEPolicy, StateFunction
 
 SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 
 INITIAL_STATE_MODES = ("data", "p0")
+KNN_DIM_MODES = ("observation", "intrinsic")
 
 # What each update records; the losses come first and are checked for NaN/inf.
 _LOSS_TERMS = {
@@ -42,6 +43,7 @@ _DIAGNOSTICS = (
     "entropy_estimate",
     "log_density_mean",
     "log_density_std",
+    "density_dim",
     "ent_coef",
     "alpha",
 )
@@ -127,6 +129,14 @@ class SEMDICE(OffPolicyAlgorithm):
         first observations of the batch's episodes).
     :param knn_k: Neighbours of the in-batch k-NN log-density of the data.
     :param knn_shift: Floor added to the RMS-normalised k-NN distance before the log.
+    :param knn_dim: The exponent m of the k-NN density r^-m: ``"observation"`` (the flat observation's
+        size, the paper's choice), ``"intrinsic"`` (a running maximum-likelihood estimate of the
+        data's intrinsic dimension from the same k-NN distances; observations usually fill far fewer
+        dimensions than they have coordinates, and the coordinate count then overstates how much
+        the density varies across the batch) or a positive int.
+    :param knn_standardize: Divide each observation dimension by its running standard deviation
+        before the k-NN search, so that every dimension counts alike in the distances; otherwise
+        the dimensions with the largest raw spread (e.g. joint velocities) decide them.
     :param ent_coef: Coefficient of the actor's entropy bonus, which keeps the policy stochastic:
         a float, or ``"auto"`` (``"auto_<init>"``) to tune it to ``target_entropy`` as SAC does.
     :param target_entropy: Target policy entropy for ``ent_coef="auto"``; ``"auto"`` is -dim(A).
@@ -176,6 +186,8 @@ class SEMDICE(OffPolicyAlgorithm):
         initial_state: str = "data",
         knn_k: int = 6,
         knn_shift: float = 1e-6,
+        knn_dim: int | str = "observation",
+        knn_standardize: bool = False,
         ent_coef: float | str = "auto",
         target_entropy: float | str = "auto",
         nu_grad_penalty: float = 0.0,
@@ -199,6 +211,13 @@ class SEMDICE(OffPolicyAlgorithm):
             raise ValueError(f"initial_state={initial_state!r} is not one of {INITIAL_STATE_MODES}.")
         if knn_k < 1:
             raise ValueError(f"knn_k must be at least 1, got {knn_k}.")
+        if isinstance(knn_dim, str):
+            if knn_dim not in KNN_DIM_MODES:
+                raise ValueError(f"knn_dim={knn_dim!r} is not one of {KNN_DIM_MODES} or a positive int.")
+            if knn_dim == "intrinsic" and knn_k < 2:
+                raise ValueError('knn_dim="intrinsic" estimates the dimension from >= 2 neighbours: set knn_k >= 2.')
+        elif not (isinstance(knn_dim, (int, np.integer)) and knn_dim > 0):
+            raise ValueError(f"knn_dim must be {' or '.join(map(repr, KNN_DIM_MODES))} or a positive int, got {knn_dim!r}.")
         if batch_size <= knn_k:
             raise ValueError(
                 f"batch_size={batch_size} must exceed knn_k={knn_k}: the k-NN density of each batch state needs "
@@ -239,6 +258,8 @@ class SEMDICE(OffPolicyAlgorithm):
         self.initial_state = initial_state
         self.knn_k = knn_k
         self.knn_shift = knn_shift
+        self.knn_dim = knn_dim
+        self.knn_standardize = knn_standardize
         self.ent_coef = ent_coef
         self.target_entropy = target_entropy
         self.nu_grad_penalty = nu_grad_penalty
@@ -269,6 +290,10 @@ class SEMDICE(OffPolicyAlgorithm):
         super()._setup_model()
         self._create_aliases()
         self.divergence = get_f_divergence(self.f_divergence)
+        observation_size = self.policy.observation_flattener.features_dim
+        self.fixed_density_dim = th.tensor(
+            float(observation_size if self.knn_dim in KNN_DIM_MODES else self.knn_dim), device=self.device
+        )
 
         if self.target_entropy == "auto":
             self.target_entropy = -float(np.prod(self.action_space.shape))  # type: ignore[arg-type]
@@ -336,13 +361,7 @@ class SEMDICE(OffPolicyAlgorithm):
         batch_size = replay_data.actions.shape[0]
         not_done = 1.0 - replay_data.dones.flatten()
 
-        with th.no_grad():
-            flat_obs = self.policy.flat_observations(obs)
-            mean_distances = knn_distances(flat_obs, self.knn_k).mean(dim=1)
-            self.policy.distance_rms.update(mean_distances)
-            log_density = knn_log_density(
-                mean_distances, flat_obs.shape[1], scale=self.policy.distance_rms.rms, shift=self.knn_shift
-            )
+        log_density, density_dim = self._log_density(obs)
 
         # 1-2. Bellman residual e and the initial-state term, with nu evaluated in one pass.
         nu_inputs = [obs, next_obs] + ([replay_data.initial_observations] if self.initial_state == "p0" else [])
@@ -419,10 +438,32 @@ class SEMDICE(OffPolicyAlgorithm):
             entropy_estimate=entropy_estimate,
             log_density_mean=log_density.mean(),
             log_density_std=log_density.std(),
+            density_dim=density_dim,
             ent_coef=ent_coef,
             alpha=alpha,
         )
         return th.stack([statistics[name].detach() for name in _RECORDED])
+
+    @th.no_grad()
+    def _log_density(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The data's k-NN log-density at each batch state, estimated inside the batch, and the
+        dimension m of its r^-m; updates the running scales.
+        """
+        flat_obs = self.policy.flat_observations(obs)
+        if self.knn_standardize:
+            self.policy.observation_std.update(flat_obs)
+            flat_obs = flat_obs / self.policy.observation_std.std
+        distances = knn_distances(flat_obs, self.knn_k)
+        mean_distances = distances.mean(dim=1)
+        self.policy.distance_rms.update(mean_distances)
+        if self.knn_dim == "intrinsic":
+            self.policy.inverse_intrinsic_dim.update(inverse_intrinsic_dimension(distances))
+            dim = 1.0 / self.policy.inverse_intrinsic_dim.mean
+        else:
+            dim = self.fixed_density_dim
+        scale = self.policy.distance_rms.rms
+        return knn_log_density(mean_distances, dim, scale=scale, shift=self.knn_shift), dim
 
     def _gradient_penalties(self, obs: PyTorchObs) -> th.Tensor:
         penalty = th.zeros((), device=self.device)
@@ -465,7 +506,7 @@ class SEMDICE(OffPolicyAlgorithm):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "nu_net", "mu_net", "divergence"]
+        return [*super()._excluded_save_params(), "actor", "critic", "nu_net", "mu_net", "divergence", "fixed_density_dim"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dual_optimizer"]
