@@ -93,6 +93,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=True,
         help="SEMDICE's k-NN density on per-dimension standardised observations",
     )
+    parser.add_argument(
+        "--semdice-actor-std", type=float, default=None, help="SEMDICE's fixed actor std (default: learned, as SAC's)"
+    )
     parser.add_argument("--semdice-kwargs", type=json.loads, default={}, help="further SEMDICE keywords, as JSON")
     # APT.
     parser.add_argument("--apt-knn-k", type=int, default=12, help="APT's k nearest neighbours")
@@ -147,7 +150,11 @@ def method_config(args: argparse.Namespace, method: str) -> dict[str, Any]:
             "ent_coef": ent_coef,
             "initial_state": args.initial_state,
             "knn_standardize": args.knn_standardize,
-            "policy_kwargs": {"net_arch": args.net_arch, "state_net_arch": args.net_arch},
+            "policy_kwargs": {
+                "net_arch": args.net_arch,
+                "state_net_arch": args.net_arch,
+                **({} if args.semdice_actor_std is None else {"actor_std": args.semdice_actor_std}),
+            },
             **args.semdice_kwargs,
         }
     else:

@@ -33,7 +33,12 @@ DEFAULT_SETTINGS = {"alpha": "0.5", "semdice_ent_coef": "auto", "initial_state":
 def semdice_settings(config: dict[str, Any]) -> dict[str, Any]:
     """The SEMDICE settings of one benchmark run that differ from the class defaults."""
     settings = {name: config.get(name, default) for name, default in DEFAULT_SETTINGS.items()}
-    settings.update(config.get("semdice_kwargs", {}))
+    extra = dict(config.get("semdice_kwargs", {}))
+    # Policy keywords count one by one; the benchmark's own network sizes are no ablation.
+    for name, value in extra.pop("policy_kwargs", {}).items():
+        if not (name in ("net_arch", "state_net_arch") and value == config.get("net_arch")):
+            extra[name] = value
+    settings.update(extra)
     return {
         name: value
         for name, value in settings.items()

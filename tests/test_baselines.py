@@ -217,14 +217,17 @@ def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
     folder = tmp_path / "ablations"
     folder.mkdir()
     curve = {"steps": [0, 50, 100], "entropy": [[10.0], [12.0], [11.0]]}
-    config = {"domains": ["walker"], "steps": 100, "learning_starts": 40, "alpha": "2.0", "semdice_kwargs": {"knn_dim": 3}}
+    config = {
+        "domains": ["walker"], "steps": 100, "learning_starts": 40, "alpha": "2.0", "net_arch": [8, 8],
+        "semdice_kwargs": {"knn_dim": 3, "policy_kwargs": {"net_arch": [8, 8], "actor_std": 0.2}},
+    }  # fmt: skip
     (folder / "walker_named_wrongly.json").write_text(json.dumps({"config": config, "walker": {"semdice": curve}}))
     rows = summary.main(["--folder", str(folder), "--plot", str(tmp_path / "ablations.png")])
     assert rows == [
         {
-            "domain": "walker", "method": "semdice", "setting": "alpha=2.0, knn_dim=3", "steps": 100,
+            "domain": "walker", "method": "semdice", "setting": "actor_std=0.2, alpha=2.0, knn_dim=3", "steps": 100,
             "untrained": 10.0, "final": 11.0, "best": 12.0, "file": str(folder / "walker_named_wrongly.json"),
         }
     ]  # fmt: skip
-    assert "| walker | semdice | alpha=2.0, knn_dim=3 | 100 | 11.0 | 12.0 | 10.0 |" in capsys.readouterr().out
+    assert "| walker | semdice | actor_std=0.2, alpha=2.0, knn_dim=3 | 100 | 11.0 | 12.0 | 10.0 |" in capsys.readouterr().out
     assert (tmp_path / "ablations.png").stat().st_size > 5_000

@@ -342,3 +342,14 @@ def test_study_cache_keeps_the_runs_of_a_study_beside_it(tmp_path):
     walker["walker/stand/semdice/seed0"] = {"final_return": 3.0}
     both = study.RunCache(tmp_path)
     assert {"walker/stand/scratch/seed0", "quadruped/walk/scratch/seed0", "walker/stand/semdice/seed0"} <= set(both.entries)
+
+
+def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_path):
+    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.2), seed=0, **FAST).learn(150)
+    semdice.save(tmp_path / "fixed_std.zip")
+    model = make_finetune_model("sac", "Pendulum-v1", tmp_path / "fixed_std.zip", seed=0, **FAST)
+    observations = _sample(semdice.observation_space)
+    _assert_same_sac_actor(model, semdice, observations)
+    assert model.actor.log_std.weight.requires_grad
+    model.learn(120)
+    assert not th.allclose(model.actor.log_std.bias, th.full_like(model.actor.log_std.bias, np.log(0.2)))

@@ -146,6 +146,20 @@ def test_knn_standardize_learns_and_is_saved(tmp_path):
     th.testing.assert_close(loaded.policy.observation_std.std, model.policy.observation_std.std)
 
 
+def test_actor_std_fixes_the_std_through_training_and_loading(tmp_path):
+    policy_kwargs = dict(TINY["policy_kwargs"], actor_std=0.2)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **{**TINY, "policy_kwargs": policy_kwargs}).learn(128)
+    observations = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (50, 3)), dtype=th.float32)
+    mean_before = model.actor.get_action_dist_params(observations)[0].detach()
+    model.learn(64, reset_num_timesteps=False)
+    mean, log_std, _ = model.actor.get_action_dist_params(observations)
+    th.testing.assert_close(log_std.exp(), th.full_like(log_std, 0.2))
+    assert not th.allclose(mean, mean_before)  # the mean still learns
+    model.save(tmp_path / "semdice.zip")
+    loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
+    assert loaded.policy.actor_std == 0.2 and not loaded.actor.log_std.weight.requires_grad
+
+
 def test_save_load_gives_the_same_actions(tmp_path):
     model = SEMDICE("MlpPolicy", "Pendulum-v1", alpha="auto", ent_coef=0.1, **TINY).learn(128)
     model.save(tmp_path / "semdice.zip")
@@ -232,6 +246,8 @@ def test_discrete_action_spaces_are_refused(action_space):
         (dict(knn_dim="manifold"), "knn_dim='manifold' is not one of"),
         (dict(knn_dim=0), "knn_dim must be 'observation' or 'intrinsic' or a positive int, got 0"),
         (dict(knn_dim="intrinsic", knn_k=1), "set knn_k >= 2"),
+        (dict(policy_kwargs=dict(actor_std=0.0)), "actor_std must be > 0"),
+        (dict(policy_kwargs=dict(actor_std=0.2), use_sde=True), "drop actor_std or use_sde"),
     ],
 )
 def test_bad_arguments_get_clear_errors(kwargs, message):

@@ -210,14 +210,16 @@ def test_trial_callback_reports_the_entropy_and_prunes():
 def test_sampler_builds_a_semdice_model():
     params = {
         "one_minus_gamma": 0.01, "batch_size_pow": 6, "learning_rate": 3e-4, "train_freq": 2, "alpha": 0.5,
-        "f_divergence": "kl", "knn_k": 12, "ent_coef": "0.01", "net_width": 64,
+        "f_divergence": "kl", "knn_k": 12, "knn_standardize": True, "ent_coef": "0.01", "net_width": 64,
     }  # fmt: skip
     trial = optuna.trial.FixedTrial(params)
     hyperparams = sample_semdice_params(trial, n_actions=1, n_envs=1, additional_args={})
     assert hyperparams == convert_semdice_params(params)
     assert hyperparams["batch_size"] == 64 and hyperparams["gamma"] == pytest.approx(0.99) and hyperparams["ent_coef"] == 0.01
     model = SEMDICE("MlpPolicy", "Pendulum-v1", **hyperparams)
-    assert model.policy.state_net_arch == [64, 64] and model.knn_k == 12
+    assert model.policy.state_net_arch == [64, 64] and model.knn_k == 12 and model.knn_standardize
+    without_the_knob = {key: value for key, value in params.items() if key != "knn_standardize"}
+    assert convert_semdice_params(without_the_knob)["knn_standardize"] is False
 
 
 def test_default_hyperparameter_files():

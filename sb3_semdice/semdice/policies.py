@@ -7,6 +7,7 @@ SEMDICE actor is an exact weight copy away from an SB3 ``SAC`` actor.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch as th
@@ -85,6 +86,10 @@ class SEMDICEPolicy(SACPolicy):
 
     :param state_net_arch: Hidden layer sizes of ``nu_net`` and ``mu_net`` (default ``[256, 256]``,
         the paper's shape).
+    :param actor_std: A fixed, state-independent standard deviation of the actor's Gaussian (before
+        the tanh), like the authors' exploration std of 0.2; ``None`` (default) learns it as SAC does.
+        It is SAC's log-std layer frozen at zero weights and bias log(actor_std), so the hand-off to
+        SAC stays an exact copy (and SAC then learns the std from there).
     """
 
     def __init__(
@@ -106,8 +111,14 @@ class SEMDICEPolicy(SACPolicy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         state_net_arch: list[int] | None = None,
+        actor_std: float | None = None,
     ):
         _check_observation_space(observation_space, features_extractor_class)
+        if actor_std is not None and not actor_std > 0:
+            raise ValueError(f"actor_std must be > 0 (or None to learn the std), got {actor_std}.")
+        if actor_std is not None and use_sde:
+            raise ValueError("actor_std fixes SAC's log-std layer, which gSDE does not have: drop actor_std or use_sde.")
+        self.actor_std = actor_std
         super().__init__(
             observation_space,
             action_space,
@@ -147,6 +158,12 @@ class SEMDICEPolicy(SACPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         # SAC's target critic has no use here: the Q target mu(s) + gamma nu(s') is built from nu and mu.
         self.actor = self.make_actor()
+        if self.actor_std is not None:
+            log_std_layer = self.actor.log_std
+            with th.no_grad():
+                log_std_layer.weight.zero_()
+                log_std_layer.bias.fill_(math.log(self.actor_std))
+            log_std_layer.requires_grad_(False)
         self.actor.optimizer = self.optimizer_class(
             self.actor.parameters(),
             lr=lr_schedule(1),  # type: ignore[call-arg]
@@ -186,6 +203,7 @@ class SEMDICEPolicy(SACPolicy):
             share_features_extractor=self.share_features_extractor,
             normalize_images=self.normalize_images,
             state_net_arch=self.state_net_arch,
+            actor_std=self.actor_std,
         )
         return data
 

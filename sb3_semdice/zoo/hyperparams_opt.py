@@ -17,7 +17,8 @@ def sample_semdice_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
 
     Sampled: learning rate, batch size (which is also the particle set of the k-NN density),
     discount, env steps per update (``train_freq``; ``gradient_steps`` stays as configured),
-    the f-divergence and its weight ``alpha``, ``knn_k``, the entropy bonus and the network width.
+    the f-divergence and its weight ``alpha``, ``knn_k``, ``knn_standardize``, the entropy bonus and
+    the network width.
     ``policy_kwargs`` is replaced as a whole, as rl_zoo3's own samplers do.
 
     :param trial: the optuna trial
@@ -34,6 +35,7 @@ def sample_semdice_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     trial.suggest_float("alpha", 0.05, 5.0, log=True)
     trial.suggest_categorical("f_divergence", ["soft_chisq", "chisq", "kl"])
     trial.suggest_int("knn_k", 3, 12)
+    trial.suggest_categorical("knn_standardize", [False, True])
     trial.suggest_categorical("ent_coef", list(ENT_COEFS))
     trial.suggest_categorical("net_width", list(NET_WIDTHS))
 
@@ -60,6 +62,8 @@ def convert_semdice_params(params: dict[str, Any]) -> dict[str, Any]:
         "alpha": params["alpha"],
         "f_divergence": params["f_divergence"],
         "knn_k": params["knn_k"],
+        # Studies from before the knob existed searched without it.
+        "knn_standardize": params.get("knn_standardize", False),
         "ent_coef": ent_coef if ent_coef.startswith("auto") else float(ent_coef),
         "policy_kwargs": {"net_arch": [width, width], "state_net_arch": [width, width]},
     }
