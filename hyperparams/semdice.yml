@@ -4,7 +4,7 @@
 
 # URLB, state-based: the settings of the paper's code (DESIGN.md §3): lr 1e-4, batch 1024,
 # hidden 256 (actor, twin Q, nu/mu), alpha 0.5, soft chi^2, gamma 0.99, one update every 2 env
-# steps, 5 000 random warm-up steps, 2 M pre-training steps.
+# steps, 5 000 random warm-up steps, 2 M pre-training steps, a fixed actor std of 0.2.
 urlb/walker-pretrain-v0: &urlb-pretrain
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
@@ -17,7 +17,7 @@ urlb/walker-pretrain-v0: &urlb-pretrain
   gradient_steps: 1
   alpha: 0.5
   f_divergence: 'soft_chisq'
-  policy_kwargs: "dict(net_arch=[256, 256], state_net_arch=[256, 256])"
+  policy_kwargs: "dict(net_arch=[256, 256], state_net_arch=[256, 256], actor_std=0.2)"
 
 urlb/quadruped-pretrain-v0:
   <<: *urlb-pretrain

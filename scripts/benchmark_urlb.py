@@ -35,6 +35,7 @@ Usage (CPU-scale defaults: 50k steps, nets [256, 256], batch 256, 3 seeds)::
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import numbers
@@ -215,7 +216,8 @@ def run_one(
     algo = SEMDICE if method == "semdice" else APT
     env = gym.make(env_id)
     eval_env = gym.make(env_id)
-    model = algo("MlpPolicy", env, seed=seed, device=args.device, **config["model"])
+    # A copy: SB3 writes into the policy_kwargs it is given (use_sde), which would change the recorded config.
+    model = algo("MlpPolicy", env, seed=seed, device=args.device, **copy.deepcopy(config["model"]))
     train_stats = _TrainStats()
     entropies, history = [], []
     try:

@@ -180,6 +180,8 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     for shared in ("batch_size", "learning_rate", "learning_starts", "train_freq", "buffer_size"):
         assert configs[0][shared] == configs[1][shared]
     assert configs[0]["policy_kwargs"]["net_arch"] == configs[1]["policy_kwargs"]["net_arch"] == [16, 16]
+    # SB3 writes use_sde into the policy_kwargs it is given; the recorded settings stay as run.
+    assert all("use_sde" not in config["policy_kwargs"] for config in configs)
 
     # Resume: every run is cached, so nothing is trained again and the result is the same.
     def fail(*args, **kwargs):

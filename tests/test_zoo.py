@@ -248,7 +248,7 @@ def test_pretraining_hyperparameters():
         assert gym.spec(f"urlb/{domain}-pretrain-v0")
         assert (entry["learning_rate"], entry["batch_size"], entry["alpha"], entry["gamma"]) == (1e-4, 1024, 0.5, 0.99)
         assert (entry["train_freq"], entry["gradient_steps"], entry["learning_starts"], entry["n_timesteps"]) == (2, 1, 5000, 2e6)
-        assert entry["policy_kwargs"] == "dict(net_arch=[256, 256], state_net_arch=[256, 256])"
+        assert entry["policy_kwargs"] == "dict(net_arch=[256, 256], state_net_arch=[256, 256], actor_std=0.2)"
 
 
 @pytest.mark.slow
