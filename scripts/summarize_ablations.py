@@ -103,15 +103,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     fig, axes = plt.subplots(1, len(domains), figsize=(7 * len(domains), 0.45 * len(rows) + 1.5), squeeze=False)
     for ax, domain in zip(axes[0], domains):
         mine = [row for row in rows if row["domain"] == domain][::-1]
-        names = [f"{row['method']}: {row['setting']}" for row in mine]
+        names = [f"{row['method']}: {row['setting']} ({row['steps']:,} steps)" for row in mine]
         colours = ["tab:blue" if row["method"] == "semdice" else "tab:gray" for row in mine]
         ax.barh(names, [row["final"] for row in mine], color=colours)
         ax.scatter([row["best"] for row in mine], names, color="black", marker="|", s=120, label="best after learning starts")
-        untrained = [row["untrained"] for row in mine if row["method"] == "semdice"]
-        if untrained:
-            ax.axvline(untrained[0], color="tab:red", linestyle="--", label="SEMDICE's untrained actor (step 0)")
-        low = min(row["final"] for row in mine)
-        ax.set_xlim(left=low - 0.1 * abs(low) - 1)
+        ax.scatter([row["untrained"] for row in mine], names, color="tab:red", marker="x", label="untrained actor (step 0)")
+        low = min(min(row["final"], row["untrained"]) for row in mine)
+        ax.set_xlim(left=low - 0.05 * abs(low) - 1)
         ax.set_xlabel("state entropy of the policy, seed 0 (nats, scaled units)")
         ax.set_title(f"{domain}: single-seed ablations")
         ax.legend(loc="lower right")
