@@ -115,8 +115,7 @@ class APTReplayBuffer(ReplayBuffer):
         """
         flat_observations = observations.flatten(start_dim=1).float()
         if self.knn_standardize:
-            self.observation_std.update(flat_observations)
-            flat_observations = flat_observations / self.observation_std.std
+            flat_observations = self.observation_std.standardize(flat_observations)
         distances = knn_distances(flat_observations, self.knn_k)
         if not self.knn_avg:
             distances = distances[:, -1:]

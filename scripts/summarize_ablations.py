@@ -42,7 +42,7 @@ def semdice_settings(config: dict[str, Any]) -> dict[str, Any]:
     return {
         name: value
         for name, value in settings.items()
-        if str(value) != str(DEFAULT_SETTINGS.get(name)) and not (name == "alpha" and float(value) == 0.5)
+        if str(value) != str(DEFAULT_SETTINGS.get(name))
     }
 
 

@@ -179,3 +179,8 @@ class RunningStd(nn.Module):
     def std(self) -> th.Tensor:
         """The running standard deviation, floored so that constant dimensions do not divide by 0."""
         return self.var.sqrt().clamp(min=_MIN_RMS)
+
+    def standardize(self, values: th.Tensor) -> th.Tensor:
+        """Fold a batch of vectors into the statistics, then divide each dimension by its running std."""
+        self.update(values)
+        return values / self.std

@@ -452,8 +452,7 @@ class SEMDICE(OffPolicyAlgorithm):
         """
         flat_obs = self.policy.flat_observations(obs)
         if self.knn_standardize:
-            self.policy.observation_std.update(flat_obs)
-            flat_obs = flat_obs / self.policy.observation_std.std
+            flat_obs = self.policy.observation_std.standardize(flat_obs)
         distances = knn_distances(flat_obs, self.knn_k)
         mean_distances = distances.mean(dim=1)
         self.policy.distance_rms.update(mean_distances)
