@@ -109,7 +109,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain_runs.json", help="per-run results")
     parser.add_argument("--rerun", action="store_true", help="ignore cached runs (and overwrite them)")
     parser.add_argument(
-        "--save-models", type=Path, default=None, help="folder for each trained model, <domain>_<method>_seed<seed>.zip"
+        "--save-models",
+        type=Path,
+        default=None,
+        help="folder for each trained model, <domain>_<method>_seed<seed>.zip; cached runs whose model it lacks run again",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -233,7 +236,7 @@ def run_one(
             eval_seconds += time.perf_counter() - start
             progress.set_postfix_str(f"{domain}/{method}/seed{seed} step {step}: H={entropies[-1]:.2f}")
         if args.save_models is not None:
-            model.save(args.save_models / f"{domain}_{method}_seed{seed}.zip")
+            model.save(model_path(args.save_models, domain, method, seed))
     finally:
         env.close()
         eval_env.close()
@@ -246,6 +249,22 @@ def run_one(
         "steps_per_second": args.steps / train_seconds,
         "diagnostics": history,
     }
+
+
+def model_path(folder: Path, domain: str, method: str, seed: int) -> Path:
+    """:return: where ``--save-models`` keeps the model of one run"""
+    return folder / f"{domain}_{method}_seed{seed}.zip"
+
+
+def needs_run(args: argparse.Namespace, cache: dict[str, Any], key: str, domain: str, method: str, seed: int) -> bool:
+    """
+    :return: whether a run must be done: it is not cached, ``--rerun`` asks for it, or ``--save-models`` wants its
+        model and the folder lacks it (the cache keeps results, not models, e.g. in a fresh clone)
+    """
+    if args.rerun or key not in cache:
+        return True
+    wants_model = args.save_models is not None and method != "random"
+    return wants_model and not model_path(args.save_models, domain, method, seed).exists()
 
 
 def load_cache(path: Path) -> dict[str, Any]:
@@ -324,7 +343,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             config = {**shared_config(args), "model": method_config(args, method)}
             for seed in args.seeds:
                 key = run_key(domain, method, seed, config)
-                plan.append((domain, method, seed, config, key, args.rerun or key not in cache))
+                plan.append((domain, method, seed, config, key, needs_run(args, cache, key, domain, method, seed)))
 
     todo = [item for item in plan if item[-1]]
     print(f"{len(plan)} runs, {len(plan) - len(todo)} cached in {args.cache}, {len(todo)} to run.")

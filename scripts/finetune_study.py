@@ -274,16 +274,40 @@ def group_runs(runs: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[di
 
 
 def summarise(runs: list[dict[str, Any]], pairs: list[tuple[str, str]]) -> list[dict[str, Any]]:
-    """:return: per task and initialisation, the mean and std (over seeds, ddof 0) of the final return"""
+    """
+    :return: per task and initialisation, the mean and std (over seeds, ddof 0) of the final return, and
+        of the return before fine-tuning (``initial``)
+    """
     groups = group_runs(runs)
     summary = []
     for domain, task in pairs:
         row: dict[str, Any] = {"domain": domain, "task": task}
         for init in INITS:
             finals = [run["final_return"] for run in groups[domain, task, init]]
-            row[init] = {"mean": float(np.mean(finals)), "std": float(np.std(finals)), "n_seeds": len(finals)}
+            initials = [run["returns"][0] for run in groups[domain, task, init]]
+            row[init] = {
+                "mean": float(np.mean(finals)),
+                "std": float(np.std(finals)),
+                "n_seeds": len(finals),
+                "initial": {"mean": float(np.mean(initials)), "std": float(np.std(initials))},
+            }
         summary.append(row)
     return summary
+
+
+def verdict(summary: list[dict[str, Any]]) -> str:
+    """:return: on how many tasks the pre-trained start ends ahead, and on how many by more than both seed spreads"""
+    gaps = [row["semdice"]["mean"] - row["scratch"]["mean"] for row in summary]
+    clear = [
+        abs(gap) > max(row["semdice"]["std"], row["scratch"]["std"]) for gap, row in zip(gaps, summary, strict=True)
+    ]
+    ahead = sum(gap > 0 for gap in gaps)
+    clearly_ahead = sum(gap > 0 and c for gap, c in zip(gaps, clear, strict=True))
+    clearly_behind = sum(gap < 0 and c for gap, c in zip(gaps, clear, strict=True))
+    return (
+        f"SAC from SEMDICE ends ahead of SAC from scratch on {ahead} of {len(summary)} tasks "
+        f"(by more than the larger seed std on {clearly_ahead}; behind by more than it on {clearly_behind})"
+    )
 
 
 def seconds_per_1k_steps(
@@ -297,14 +321,15 @@ def seconds_per_1k_steps(
 
 
 def markdown_table(summary: list[dict[str, Any]]) -> str:
-    """:return: the final returns as a markdown table, mean ± std over seeds"""
+    """:return: the final returns, and the returns before fine-tuning, as a markdown table, mean ± std over seeds"""
     lines = [
-        f"| domain | task | {' | '.join(INITS.values())} |",
-        f"|---|---|{'---|' * len(INITS)}",
+        f"| domain | task | {' | '.join(INITS.values())} | before fine-tuning: {' / '.join(INITS)} |",
+        f"|---|---|{'---|' * (len(INITS) + 1)}",
     ]
     for row in summary:
         cells = [f"{row[init]['mean']:.1f} ± {row[init]['std']:.1f}" for init in INITS]
-        lines.append(f"| {row['domain']} | {row['task']} | {' | '.join(cells)} |")
+        initial = " / ".join(f"{row[init]['initial']['mean']:.1f} ± {row[init]['initial']['std']:.1f}" for init in INITS)
+        lines.append(f"| {row['domain']} | {row['task']} | {' | '.join(cells)} | {initial} |")
     return "\n".join(lines)
 
 
@@ -403,6 +428,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "seconds_per_1k_steps": timing,
         "pretrain_seconds": pretrain_seconds,
         "summary": summary,
+        "verdict": verdict(summary),
         "runs": runs,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -410,6 +436,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     plot(runs, pairs, args)
     print(markdown_table(summary))
     print(f"\nFinal evaluation return, mean ± std over {len(args.seeds)} seeds; wrote {args.out} and {args.figure}")
+    print(results["verdict"])
     print("Wall-clock seconds per 1000 steps: " + ", ".join(f"{name} {value:.1f}" for name, value in timing.items()))
     return results
 

@@ -191,6 +191,18 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     benchmark.main(argv)
     assert json.loads(output.read_text())["walker"] == result["walker"]
 
+    # The cache keeps results, not models: with --save-models, a run whose model is missing is run again.
+    (tmp_path / "models" / "walker_semdice_seed0.zip").unlink()
+    redone = []
+
+    def record(domain, method, seed, *args, **kwargs):
+        redone.append((domain, method, seed))
+        return runs[next(key for key in runs if key.startswith(f"{domain}/{method}/seed{seed}"))]
+
+    monkeypatch.setattr(benchmark, "run_one", record)
+    benchmark.main([*argv, "--save-models", str(tmp_path / "models")])
+    assert redone == [("walker", "semdice", 0)]
+
 
 def test_benchmark_processes_can_share_one_cache(tmp_path):
     benchmark = _load_benchmark_script()

@@ -297,7 +297,11 @@ def test_study_runs_and_resumes(tmp_path, monkeypatch, capsys):
     assert written["config"]["pretrain_steps"] == 200 and written["config"]["tasks"] == ["walker/stand"]
     assert (tmp_path / "study.png").stat().st_size > 10_000
     table = capsys.readouterr().out
-    assert "| domain | task | SAC from scratch | SAC from SEMDICE |" in table and "| walker | stand |" in table
+    assert "| domain | task | SAC from scratch | SAC from SEMDICE | before fine-tuning: scratch / semdice |" in table
+    assert "| walker | stand |" in table and written["verdict"] in table
+    for init in ("scratch", "semdice"):
+        initial = next(run["returns"][0] for run in written["runs"] if run["init"] == init)
+        assert written["summary"][0][init]["initial"] == {"mean": initial, "std": 0.0}
 
     # A second call finds every run in the cache and trains nothing.
     def no_training(*args, **kwargs):
@@ -332,6 +336,19 @@ def test_study_fine_tunes_models_from_the_pretraining_benchmark(tmp_path, monkey
     assert results["config"]["pretrained_dir"] == str(models.resolve())
     with pytest.raises(SystemExit, match="has no walker_semdice_seed1.zip"):
         study.main([*argv, "--pretrain-steps", "150", "--seeds", "1"])
+
+
+def test_study_verdict_counts_tasks_won_and_lost_beyond_the_seed_spread():
+    study = _load_study()
+
+    def row(scratch, semdice):
+        return {init: {"mean": mean, "std": std} for init, (mean, std) in {"scratch": scratch, "semdice": semdice}.items()}
+
+    summary = [row((10.0, 2.0), (20.0, 1.0)), row((10.0, 3.0), (9.0, 1.0)), row((30.0, 1.0), (20.0, 2.0))]
+    assert study.verdict(summary) == (
+        "SAC from SEMDICE ends ahead of SAC from scratch on 1 of 3 tasks "
+        "(by more than the larger seed std on 1; behind by more than it on 1)"
+    )
 
 
 def test_study_cache_keeps_the_runs_of_a_study_beside_it(tmp_path):
