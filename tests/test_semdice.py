@@ -167,7 +167,7 @@ def test_save_load_gives_the_same_actions(tmp_path):
     observations = np.random.default_rng(0).uniform(-1, 1, (50, 3)).astype(np.float32)
     np.testing.assert_array_equal(model.predict(observations, deterministic=True)[0], loaded.predict(observations, deterministic=True)[0])
     assert th.equal(_parameters(model), _parameters(loaded))
-    assert float(loaded.log_alpha.exp()) == pytest.approx(float(model.log_alpha.exp()))
+    assert loaded.log_alpha.item() == pytest.approx(model.log_alpha.item())
     assert float(loaded.policy.distance_rms.rms) == pytest.approx(float(model.policy.distance_rms.rms))
     loaded.set_env(make_vec_env("Pendulum-v1", n_envs=1))
     loaded.learn(70, reset_num_timesteps=False)
