@@ -1,16 +1,29 @@
 """
-Throughput of SEMDICE against SB3's SAC: environment steps per second with updates.
+Throughput of SEMDICE against SB3's SAC, and the memory of their replay buffers.
 
-Both algorithms run on the same env, walker-walk through Shimmy with its observation
-flattened (``urlb/walker-walk-v0``: SB3's own ``CombinedExtractor`` and ``DictReplayBuffer``
-both fail on the scalar ``height`` entry of Shimmy's Dict observation), with the same
-actor/critic ``net_arch``, batch size, ``train_freq`` and ``gradient_steps``, and are measured
-in alternating rounds within one process so that machine load affects both alike.
+Three measurements (``--measure``, all by default):
 
-    python scripts/bench_throughput.py                 # batch 256 and 1024, hidden 256
-    python scripts/bench_throughput.py --batch-sizes 256 --steps 2000 --rounds 5
+- ``env-steps``: environment steps per second with updates. Both algorithms run on the same env,
+  walker-walk through Shimmy with its observation flattened (``urlb/walker-walk-v0``: SB3's own
+  ``CombinedExtractor`` and ``DictReplayBuffer`` both fail on the scalar ``height`` entry of
+  Shimmy's Dict observation), with the same actor/critic ``net_arch``, batch size, ``train_freq``
+  and ``gradient_steps``.
+- ``cost-curve``: updates per second against the batch size (observation size 24, walker's) and
+  against the observation size (batch 256), where the in-batch k-NN's B^2 * dim term shows. The
+  env draws Gaussian observations (no simulator to wait for) and 6-dimensional actions; each
+  model's buffer is filled first, then ``train`` is timed.
+- ``memory``: the bytes of the replay buffers' arrays for ``--memory-buffer-size`` transitions
+  of walker and quadruped, SEMDICE's against SB3's ``ReplayBuffer``. Arrays are allocated with
+  ``np.zeros`` and never written here, so the OS commits none of them.
 
-Writes ``benchmarks/throughput.json`` and ``benchmarks/throughput.png`` and prints the table.
+SAC and SEMDICE are timed in alternating rounds within one process, so that machine load affects
+both alike; every table gives the median and the per-round range.
+
+    python scripts/bench_throughput.py --threads 1 --rounds 5 --steps 200   # the README's figures
+    python scripts/bench_throughput.py --quick   # tiny sizes, written to the temp folder: does it run?
+
+Writes ``benchmarks/throughput.json``, ``benchmarks/throughput.png`` (env steps/s) and
+``benchmarks/throughput_curve.png`` (the cost curve), and prints the tables.
 """
 
 from __future__ import annotations
@@ -19,28 +32,83 @@ import argparse
 import json
 import os
 import platform
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
+from gymnasium import spaces  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
+from stable_baselines3.common.buffers import ReplayBuffer  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import sb3_semdice.envs  # noqa: E402,F401
-from sb3_semdice import SEMDICE  # noqa: E402
+from sb3_semdice import SEMDICE, DICEReplayBuffer  # noqa: E402
+from sb3_semdice.common.buffers import held_nbytes  # noqa: E402
 
 ALGORITHMS = {"SAC": SAC, "SEMDICE": SEMDICE}
+MEASUREMENTS = ("env-steps", "cost-curve", "memory")
+# Walker's action size, kept for every observation size so that only the observation size varies.
+CURVE_ACTION_SIZE = 6
+# dm-control's episode length, which sets how many episode starts a full SEMDICE buffer holds.
+EPISODE_LENGTH = 1000
+QUICK = dict(
+    hidden=32,
+    batch_sizes=[32],
+    steps=20,
+    rounds=2,
+    curve_batch_sizes=[32, 64],
+    curve_obs_sizes=[4, 8],
+    curve_batch_obs_size=4,
+    curve_obs_batch_size=32,
+    curve_updates=2,
+    curve_rounds=2,
+    memory_buffer_size=10_000,
+)
+
+
+class GaussianObservationEnv(gym.Env):
+    """
+    Standard-normal observations and ``EPISODE_LENGTH``-step episodes: an env that costs next to nothing,
+    so that filling a buffer is quick.
+
+    :param obs_size: Observation size.
+    :param action_size: Action size.
+    """
+
+    def __init__(self, obs_size: int, action_size: int = CURVE_ACTION_SIZE) -> None:
+        self.observation_space = spaces.Box(-np.inf, np.inf, (obs_size,), np.float32)
+        self.action_space = spaces.Box(-1, 1, (action_size,), np.float32)
+        self._t = 0
+
+    def _observation(self) -> np.ndarray:
+        return self.np_random.standard_normal(self.observation_space.shape, dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._t = 0
+        return self._observation(), {}
+
+    def step(self, action):
+        self._t += 1
+        return self._observation(), 0.0, False, self._t >= EPISODE_LENGTH, {}
+
+
+def policy_kwargs(name: str, hidden: int) -> dict:
+    """The same ``net_arch`` for every network of both algorithms."""
+    kwargs: dict = dict(net_arch=[hidden, hidden])
+    if name == "SEMDICE":
+        kwargs["state_net_arch"] = [hidden, hidden]
+    return kwargs
 
 
 def build(name: str, env_id: str, hidden: int, batch_size: int, train_freq: int, gradient_steps: int, seed: int):
     """One model per algorithm, warmed up past ``learning_starts`` so that every measured step updates."""
-    policy_kwargs: dict = dict(net_arch=[hidden, hidden])
-    if name == "SEMDICE":
-        policy_kwargs["state_net_arch"] = [hidden, hidden]
     model = ALGORITHMS[name](
         "MlpPolicy",
         gym.make(env_id),
@@ -48,11 +116,32 @@ def build(name: str, env_id: str, hidden: int, batch_size: int, train_freq: int,
         learning_starts=batch_size,
         train_freq=train_freq,
         gradient_steps=gradient_steps,
-        policy_kwargs=policy_kwargs,
+        policy_kwargs=policy_kwargs(name, hidden),
         seed=seed,
         device="cpu",
     )
     model.learn(batch_size + 50)
+    return model
+
+
+def build_filled(name: str, obs_size: int, hidden: int, batch_size: int, seed: int):
+    """
+    A model whose buffer holds ``2 * batch_size`` transitions of :class:`GaussianObservationEnv`, after one update.
+
+    :param batch_size: The largest batch size the model will be timed at.
+    """
+    fill_steps = 2 * batch_size
+    model = ALGORITHMS[name](
+        "MlpPolicy",
+        GaussianObservationEnv(obs_size),
+        buffer_size=fill_steps,
+        batch_size=batch_size,
+        learning_starts=fill_steps,
+        policy_kwargs=policy_kwargs(name, hidden),
+        seed=seed,
+        device="cpu",
+    )
+    model.learn(fill_steps + 1)
     return model
 
 
@@ -62,21 +151,25 @@ def steps_per_second(model, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="urlb/walker-walk-v0")
-    parser.add_argument("--hidden", type=int, default=256)
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
-    parser.add_argument("--train-freq", type=int, default=1)
-    parser.add_argument("--gradient-steps", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=300, help="env steps per measured round")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=th.get_num_threads())
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/throughput.json"))
-    args = parser.parse_args(argv)
-    th.set_num_threads(args.threads)
+def updates_per_second(model, batch_size: int, updates: int) -> float:
+    start = time.perf_counter()
+    model.train(gradient_steps=updates, batch_size=batch_size)
+    return updates / (time.perf_counter() - start)
 
+
+def compare(rates: dict[str, list[float]], unit: str) -> dict:
+    """Per-round rates of both algorithms: medians, per-round ranges and SEMDICE / SAC ratios."""
+    ratios = [semdice / sac for semdice, sac in zip(rates["SEMDICE"], rates["SAC"])]
+    return {
+        unit: rates,
+        f"median_{unit}": {name: float(np.median(values)) for name, values in rates.items()},
+        f"range_{unit}": {name: [min(values), max(values)] for name, values in rates.items()},
+        "ratio_per_round": ratios,
+        "ratio": float(np.median(rates["SEMDICE"]) / np.median(rates["SAC"])),
+    }
+
+
+def measure_env_steps(args: argparse.Namespace) -> list[dict]:
     results = []
     for batch_size in args.batch_sizes:
         models = {
@@ -87,35 +180,166 @@ def main(argv: list[str] | None = None) -> dict:
         for _ in tqdm(range(args.rounds), desc=f"batch {batch_size}"):
             for name, model in models.items():
                 rates[name].append(steps_per_second(model, args.steps))
-        ratios = [semdice / sac for semdice, sac in zip(rates["SEMDICE"], rates["SAC"])]
-        results.append(
+        results.append(dict(batch_size=batch_size, **compare(rates, "steps_per_second")))
+    return results
+
+
+def measure_updates(models: dict[str, Any], batch_size: int, args: argparse.Namespace) -> dict:
+    for model in models.values():
+        model.train(gradient_steps=1, batch_size=batch_size)  # warm-up at this size
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(args.curve_rounds):
+        for name, model in models.items():
+            rates[name].append(updates_per_second(model, batch_size, args.curve_updates))
+    return compare(rates, "updates_per_second")
+
+
+def measure_cost_curve(args: argparse.Namespace) -> dict:
+    """Updates/s against the batch size at ``curve_batch_obs_size``, and against the observation size at ``curve_obs_batch_size``."""
+    largest_batch_size = max(*args.curve_batch_sizes, args.curve_obs_batch_size)
+    vs_batch_size, vs_observation_size = [], []
+    for obs_size in tqdm(sorted({*args.curve_obs_sizes, args.curve_batch_obs_size}), desc="cost curve"):
+        models = {name: build_filled(name, obs_size, args.hidden, largest_batch_size, args.seed) for name in ALGORITHMS}
+        if obs_size == args.curve_batch_obs_size:
+            for batch_size in args.curve_batch_sizes:
+                vs_batch_size.append(dict(obs_size=obs_size, batch_size=batch_size, **measure_updates(models, batch_size, args)))
+        if obs_size in args.curve_obs_sizes:
+            batch_size = args.curve_obs_batch_size
+            vs_observation_size.append(dict(obs_size=obs_size, batch_size=batch_size, **measure_updates(models, batch_size, args)))
+    return dict(
+        action_size=CURVE_ACTION_SIZE,
+        buffer_transitions=2 * largest_batch_size,
+        updates_per_round=args.curve_updates,
+        rounds=args.curve_rounds,
+        vs_batch_size=vs_batch_size,
+        vs_observation_size=vs_observation_size,
+    )
+
+
+def measure_memory(args: argparse.Namespace) -> list[dict]:
+    """Bytes of SB3's and SEMDICE's buffers, empty and with a full buffer's episode starts in SEMDICE's tables."""
+    rows = []
+    for env_id in args.memory_envs:
+        env = gym.make(env_id)
+        size, observation_space, action_space = args.memory_buffer_size, env.observation_space, env.action_space
+        env.close()
+        sb3 = held_nbytes(ReplayBuffer(size, observation_space, action_space))
+        without_initial = held_nbytes(DICEReplayBuffer(size, observation_space, action_space, store_initial_observations=False))
+        semdice = DICEReplayBuffer(size, observation_space, action_space)
+        empty = held_nbytes(semdice)
+        # Its episode table as the buffer's adds would leave it, without writing (committing) the buffer's arrays.
+        episodes = size // EPISODE_LENGTH
+        for episode in range(episodes):
+            semdice._episode_tables[0].append(episode * EPISODE_LENGTH, observation_space.sample(), oldest_held_step=0)
+        full = held_nbytes(semdice)
+        rows.append(
             dict(
-                batch_size=batch_size,
-                steps_per_second=rates,
-                median_steps_per_second={name: float(np.median(values)) for name, values in rates.items()},
-                ratio_per_round=ratios,
-                ratio=float(np.median(rates["SEMDICE"]) / np.median(rates["SAC"])),
+                env=env_id,
+                observation_shape=list(observation_space.shape),
+                action_shape=list(action_space.shape),
+                buffer_size=size,
+                episodes_held=episodes,
+                sb3_bytes=sb3,
+                semdice_bytes=dict(empty=empty, full=full, store_initial_observations_false=without_initial),
+                ratio=dict(empty=empty / sb3, full=full / sb3, store_initial_observations_false=without_initial / sb3),
             )
         )
+    return rows
 
-    report = dict(
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--measure", nargs="+", choices=MEASUREMENTS, default=list(MEASUREMENTS))
+    parser.add_argument("--env", default="urlb/walker-walk-v0")
+    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 1024])
+    parser.add_argument("--train-freq", type=int, default=1)
+    parser.add_argument("--gradient-steps", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=300, help="env steps per measured round")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--curve-batch-sizes", type=int, nargs="+", default=[256, 512, 1024, 2048, 4096])
+    parser.add_argument("--curve-obs-sizes", type=int, nargs="+", default=[24, 78, 256])
+    parser.add_argument("--curve-batch-obs-size", type=int, default=24, help="observation size of the batch-size sweep")
+    parser.add_argument("--curve-obs-batch-size", type=int, default=256, help="batch size of the observation-size sweep")
+    parser.add_argument("--curve-updates", type=int, default=20, help="updates per measured round")
+    parser.add_argument("--curve-rounds", type=int, default=3)
+    parser.add_argument("--memory-envs", nargs="+", default=["urlb/walker-walk-v0", "urlb/quadruped-walk-v0"])
+    parser.add_argument("--memory-buffer-size", type=int, default=1_000_000)
+    parser.add_argument("--quick", action="store_true", help=f"tiny sizes, to check that the script runs; sets {sorted(QUICK)}")
+    parser.add_argument("--threads", type=int, default=th.get_num_threads())
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, help="default: benchmarks/throughput.json; with --quick, in the temp folder")
+    args = parser.parse_args(argv)
+    if args.quick:
+        vars(args).update(QUICK)
+    if args.out is None:
+        args.out = Path(tempfile.gettempdir(), "throughput_quick.json") if args.quick else Path("benchmarks/throughput.json")
+    th.set_num_threads(args.threads)
+
+    report: dict = dict(
         config=dict(vars(args), out=str(args.out), torch=th.__version__, machine=platform.processor() or platform.machine()),
-        results=results,
     )
+    if "memory" in args.measure:
+        report["memory"] = measure_memory(args)
+    if "env-steps" in args.measure:
+        report["results"] = measure_env_steps(args)
+    if "cost-curve" in args.measure:
+        report["cost_curve"] = measure_cost_curve(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
-    plot(report, args.out.with_suffix(".png"))
-    print(f"\n{args.env}, net [{args.hidden}, {args.hidden}], train_freq {args.train_freq}, "
-          f"gradient_steps {args.gradient_steps}, {args.threads} torch thread(s), {args.rounds} rounds of {args.steps} steps")
-    print("| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC (median; per-round range) |")
-    print("|---|---|---|---|")
-    for row in results:
-        median = row["median_steps_per_second"]
-        print(
-            f"| {row['batch_size']} | {median['SAC']:.1f} | {median['SEMDICE']:.1f} | "
-            f"{row['ratio']:.2f} ({min(row['ratio_per_round']):.2f}-{max(row['ratio_per_round']):.2f}) |"
-        )
+    print_tables(report)
+    if "results" in report:
+        plot(report, args.out.with_suffix(".png"))
+    if "cost_curve" in report:
+        plot_cost_curve(report, args.out.with_name(f"{args.out.stem}_curve.png"))
     return report
+
+
+def _median_and_range(row: dict, unit: str, name: str) -> str:
+    low, high = row[f"range_{unit}"][name]
+    return f"{row[f'median_{unit}'][name]:.1f} ({low:.1f}-{high:.1f})"
+
+
+def _ratio_and_range(row: dict) -> str:
+    return f"{row['ratio']:.2f} ({min(row['ratio_per_round']):.2f}-{max(row['ratio_per_round']):.2f})"
+
+
+def print_tables(report: dict) -> None:
+    config = report["config"]
+    if "memory" in report:
+        print(f"\nReplay memory, {config['memory_buffer_size']} transitions (MiB of arrays; SEMDICE / SB3)")
+        print("| env | SB3 ReplayBuffer | SEMDICE empty | SEMDICE, full buffer's episode starts | store_initial_observations=False |")
+        print("|---|---|---|---|---|")
+        for row in report["memory"]:
+            mib, ratio = {key: value / 2**20 for key, value in row["semdice_bytes"].items()}, row["ratio"]
+            print(
+                f"| {row['env']} | {row['sb3_bytes'] / 2**20:.1f} | {mib['empty']:.1f} ({ratio['empty']:.4f}) | "
+                f"{mib['full']:.1f} ({ratio['full']:.4f}) | {mib['store_initial_observations_false']:.1f} "
+                f"({ratio['store_initial_observations_false']:.4f}) |"
+            )
+    if "results" in report:
+        print(f"\n{config['env']}, net [{config['hidden']}, {config['hidden']}], train_freq {config['train_freq']}, "
+              f"gradient_steps {config['gradient_steps']}, {config['threads']} torch thread(s), "
+              f"{config['rounds']} rounds of {config['steps']} steps (median; per-round range)")
+        print("| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC |")
+        print("|---|---|---|---|")
+        for row in report["results"]:
+            print(
+                f"| {row['batch_size']} | {_median_and_range(row, 'steps_per_second', 'SAC')} | "
+                f"{_median_and_range(row, 'steps_per_second', 'SEMDICE')} | {_ratio_and_range(row)} |"
+            )
+    if "cost_curve" in report:
+        curve = report["cost_curve"]
+        print(f"\nUpdates/s, net [{config['hidden']}, {config['hidden']}], action size {curve['action_size']}, "
+              f"{config['threads']} torch thread(s), {curve['rounds']} rounds of {curve['updates_per_round']} updates "
+              "(median; per-round range)")
+        print("| batch | obs size | SAC updates/s | SEMDICE updates/s | SEMDICE/SAC |")
+        print("|---|---|---|---|---|")
+        for row in curve["vs_batch_size"] + curve["vs_observation_size"]:
+            print(
+                f"| {row['batch_size']} | {row['obs_size']} | {_median_and_range(row, 'updates_per_second', 'SAC')} | "
+                f"{_median_and_range(row, 'updates_per_second', 'SEMDICE')} | {_ratio_and_range(row)} |"
+            )
 
 
 def plot(report: dict, path: Path) -> None:
@@ -141,6 +365,37 @@ def plot(report: dict, path: Path) -> None:
     ax.set_title(f"{config['env']}, hidden {config['hidden']}, {config['threads']} thread(s)")
     ax.legend(loc="lower left")
     ax.margins(y=0.15)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_cost_curve(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curve, config = report["cost_curve"], report["config"]
+    sweeps = (("vs_batch_size", "batch_size", "batch size"), ("vs_observation_size", "obs_size", "observation size"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, (sweep, x_key, x_label) in zip(axes, sweeps):
+        rows = curve[sweep]
+        xs = [row[x_key] for row in rows]
+        for name in ALGORITHMS:
+            medians = np.array([row["median_updates_per_second"][name] for row in rows])
+            ranges = np.array([row["range_updates_per_second"][name] for row in rows]).reshape(-1, 2)
+            ax.errorbar(xs, medians, yerr=[medians - ranges[:, 0], ranges[:, 1] - medians], marker="o", capsize=4, label=name)
+        for x, row in zip(xs, rows):
+            ax.annotate(f"{row['ratio']:.2f}", (x, row["median_updates_per_second"]["SEMDICE"]), textcoords="offset points",
+                        xytext=(0, -14), ha="center", fontsize=8)
+        fixed = f"observation size {rows[0]['obs_size']}" if x_key == "batch_size" else f"batch {rows[0]['batch_size']}"
+        ax.set(xscale="log", yscale="log", xlabel=x_label, ylabel="updates / s", title=f"{fixed} (SEMDICE/SAC under its points)")
+        ax.set_xticks(xs, [str(x) for x in xs], minor=False)
+        ax.set_xticks([], minor=True)
+        ax.legend()
+    fig.suptitle(f"hidden {config['hidden']}, action size {curve['action_size']}, {config['threads']} thread(s); "
+                 "bars: per-round range")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
