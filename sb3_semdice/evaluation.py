@@ -20,14 +20,19 @@ Protocol of :func:`state_entropy`:
 * **estimator**: Kozachenko-Leonenko with the k-th nearest neighbour, k = 12
   (:func:`~sb3_semdice.common.density.kozachenko_leonenko_entropy`).
 * **seed**: ``seed`` seeds the first reset, the policy's action sampling (in a forked torch RNG, so
-  the caller's random streams are left alone) and the subsampling: a fixed seed gives the same number.
+  the caller's random streams are left alone, held by one thread at a time, so that calls from
+  several threads give the number of a serial call) and the subsampling: a fixed seed gives the same
+  number.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
+import os
 import re
+import threading
 from collections.abc import Sequence
 from importlib import resources
 from typing import Any
@@ -41,12 +46,17 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_semdice.baselines import RandomPolicy
 from sb3_semdice.common.density import kozachenko_leonenko_entropy
+from sb3_semdice.common.validation import is_int
 
 DEFAULT_N_STATES = 10_000
 DEFAULT_K = 12
 SCALES_RESOURCE = "data/entropy_scales.json"
 
 ScaleSpec = str | float | Sequence[float] | np.ndarray | None
+
+# torch has one global random generator, which SB3's predict samples from: a seeded rollout forks it,
+# and two threads that fork it at once would draw from each other's seeded stream.
+_SEEDED_ROLLOUT = threading.Lock()
 
 
 @functools.cache
@@ -85,23 +95,11 @@ def resolve_scale(scale: ScaleSpec, env: gym.Env | str, obs_dim: int) -> np.ndar
     :param obs_dim: Size of the flattened observations.
     :return: The scale, shape [obs_dim].
     """
-    if scale is None:
-        domain = env_domain(env)
-        if domain is None:
-            env_id = env if isinstance(env, str) else getattr(env.spec, "id", None)
-            raise ValueError(
-                f"No shipped entropy scale for environment {env_id!r} (known domains: "
-                f"{', '.join(load_entropy_scales()['domains'])}). "
-                'Pass scale="none" for raw observation units, or a float / per-dimension sequence.'
-            )
-        scale = domain
+    scale = named_scale(scale, env)
     if isinstance(scale, str):
         if scale == "none":
             return np.ones(obs_dim)
-        domains = load_entropy_scales()["domains"]
-        if scale not in domains:
-            raise ValueError(f'Unknown scale {scale!r}: use None, "none", one of {", ".join(domains)}, or numbers.')
-        scale = domains[scale]["scale"]
+        scale = load_entropy_scales()["domains"][scale]["scale"]
     values = np.asarray(scale, dtype=np.float64)
     if values.ndim == 0:
         values = np.full(obs_dim, float(values))
@@ -110,6 +108,52 @@ def resolve_scale(scale: ScaleSpec, env: gym.Env | str, obs_dim: int) -> np.ndar
     if not np.all(values > 0):
         raise ValueError("Every entry of the scale must be > 0.")
     return values
+
+
+def named_scale(scale: ScaleSpec, env: gym.Env | str) -> ScaleSpec:
+    """
+    The scale with ``None`` replaced by the environment's domain; refuses an environment without a
+    shipped scale and an unknown name, before any rollout.
+
+    :param scale: As for :func:`resolve_scale`.
+    :param env: The environment (or its id) whose domain ``scale=None`` looks up.
+    :return: A domain name, ``"none"``, or the numbers as given.
+    """
+    domains = load_entropy_scales()["domains"]
+    if scale is None:
+        domain = env_domain(env)
+        if domain is None:
+            env_id = env if isinstance(env, str) else getattr(env.spec, "id", None)
+            raise ValueError(
+                f"No shipped entropy scale for environment {env_id!r} (known domains: {', '.join(domains)}). "
+                'Pass scale="none" for raw observation units, or a float / per-dimension sequence.'
+            )
+        return domain
+    if isinstance(scale, str) and scale != "none" and scale not in domains:
+        raise ValueError(f'Unknown scale {scale!r}: use None, "none", one of {", ".join(domains)}, or numbers.')
+    return scale
+
+
+def _check_sizes(n_states: Any, k: Any) -> None:
+    """Refuse an estimator neighbour ``k`` or a state count that the estimate cannot use."""
+    for name, value in (("n_states", n_states), ("k", k)):
+        if not is_int(value):
+            raise TypeError(f"{name} must be an int, got {value!r}.")
+    if k < 1:
+        raise ValueError(f"k must be >= 1 (the estimator's k-th nearest neighbour), got {k}.")
+    if n_states <= k:
+        raise ValueError(f"n_states={n_states} must exceed k={k}.")
+
+
+def _check_distinct(states: np.ndarray, k: int) -> None:
+    """Refuse states with more than ``k`` copies of one state, whose k-th neighbour distance 0 makes the estimate -inf."""
+    _, counts = np.unique(states, axis=0, return_counts=True)
+    if counts.max() > k:
+        raise ValueError(
+            f"{counts.max()} of the {len(states)} states are one and the same, more than k={k}: the k-NN entropy "
+            "estimate is then -inf. The policy or the environment repeats an observation exactly (a constant "
+            "observation, an environment that does not move?); check them, or raise k."
+        )
 
 
 def _make_env(env: gym.Env | str, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
@@ -145,6 +189,8 @@ def collect_states(
     :param deterministic: Use the policy's deterministic action (the protocol uses ``False``).
     :return: Flattened observations, float64, shape [n_states, obs_dim].
     """
+    if not is_int(n_states):
+        raise TypeError(f"n_states must be an int, got {n_states!r}.")
     if n_states < 1:
         raise ValueError(f"n_states must be >= 1, got {n_states}.")
     if hasattr(model, "get_vec_normalize_env") and model.get_vec_normalize_env() is not None:
@@ -158,9 +204,10 @@ def collect_states(
         model = RandomPolicy(env.action_space, seed=seed)
     device = th.device(getattr(model, "device", "cpu"))
     cuda_devices = [device.index or 0] if device.type == "cuda" else []
+    seeded = seed is not None
     try:
-        with th.random.fork_rng(devices=cuda_devices, enabled=seed is not None):
-            if seed is not None:
+        with _SEEDED_ROLLOUT if seeded else contextlib.nullcontext(), th.random.fork_rng(devices=cuda_devices, enabled=seeded):
+            if seeded:
                 th.manual_seed(seed)
             states = _rollout(model, env, n_states, seed, deterministic)
     finally:
@@ -216,23 +263,26 @@ def state_entropy(
     :param deterministic: Evaluate the deterministic policy instead (not the protocol).
     :return: The entropy estimate.
     """
-    if n_states <= k:
-        raise ValueError(f"n_states={n_states} must exceed k={k}.")
+    _check_sizes(n_states, k)
     owns_env = isinstance(env, str)
     env = _make_env(env)
     try:
+        named_scale(scale, env)
         states = collect_states(model, env, n_states=n_states, seed=seed, deterministic=deterministic)
-        scales = resolve_scale(scale, env, states.shape[1])
+        scaled = states / resolve_scale(scale, env, states.shape[1])
     finally:
         if owns_env:
             env.close()
-    return kozachenko_leonenko_entropy(th.from_numpy(states / scales), k=k)
+    _check_distinct(scaled, k)
+    return kozachenko_leonenko_entropy(th.from_numpy(scaled), k=k)
 
 
 class EntropyEvalCallback(BaseCallback):
     """
     Log the state entropy of the policy being trained (:func:`state_entropy`) as ``eval/state_entropy``,
-    every ``eval_freq`` environment steps, then dump the logger, as SB3's ``EvalCallback`` does.
+    every ``eval_freq`` environment steps, then dump the logger; like SB3's ``EvalCallback``, it can
+    also keep the model of highest state entropy (``best_model.zip``) and every result
+    (``evaluations.npz``, arrays ``timesteps`` and ``state_entropy``).
 
     Constructible from plain keywords, so that rl_zoo3 hyperparameters can name it::
 
@@ -252,6 +302,9 @@ class EntropyEvalCallback(BaseCallback):
         policy only); ``None`` for unseeded.
     :param env_id: Id of the evaluation environment, when ``eval_env`` is not given.
     :param env_kwargs: Keyword arguments of ``gym.make`` for an environment made from an id.
+    :param best_model_save_path: Folder to save ``best_model.zip`` in, at each new highest state
+        entropy; ``None`` saves none.
+    :param log_path: Folder to write ``evaluations.npz`` in after each evaluation; ``None`` writes none.
     :param verbose: 1 prints each evaluation.
     """
 
@@ -265,22 +318,28 @@ class EntropyEvalCallback(BaseCallback):
         seed: int | None = 0,
         env_id: str | None = None,
         env_kwargs: dict[str, Any] | None = None,
+        best_model_save_path: str | None = None,
+        log_path: str | None = None,
         verbose: int = 1,
     ):
         super().__init__(verbose=verbose)
         if eval_env is not None and env_id is not None:
             raise ValueError("Pass eval_env or env_id, not both.")
-        if eval_freq < 1:
-            raise ValueError(f"eval_freq must be >= 1, got {eval_freq}.")
-        if n_states <= k:
-            raise ValueError(f"n_states={n_states} must exceed k={k}.")
+        if not (is_int(eval_freq) and eval_freq >= 1):
+            raise ValueError(f"eval_freq must be an int >= 1, got {eval_freq!r}.")
+        _check_sizes(n_states, k)
         self.eval_env_spec = eval_env if eval_env is not None else env_id
+        if self.eval_env_spec is not None:
+            # Now, not at the first evaluation eval_freq steps into training.
+            named_scale(scale, self.eval_env_spec)
         self.eval_freq = eval_freq
         self.n_states = n_states
         self.k = k
         self.scale = scale
         self.seed = seed
         self.env_kwargs = env_kwargs
+        self.best_model_save_path = best_model_save_path
+        self.log_path = log_path
         self.eval_env: gym.Env | None = None
         self._owns_env = False
         self._next_eval = eval_freq
@@ -299,6 +358,10 @@ class EntropyEvalCallback(BaseCallback):
             spec = spec.id
         self._owns_env = isinstance(spec, str)
         self.eval_env = _make_env(spec, self.env_kwargs) if isinstance(spec, str) else spec
+        resolve_scale(self.scale, self.eval_env, spaces.flatdim(self.eval_env.observation_space))
+        for folder in (self.best_model_save_path, self.log_path):
+            if folder is not None:
+                os.makedirs(folder, exist_ok=True)
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next_eval:
@@ -310,8 +373,13 @@ class EntropyEvalCallback(BaseCallback):
         """Measure, record and dump the state entropy now; also kept in ``timesteps`` / ``entropies``."""
         assert self.eval_env is not None
         entropy = state_entropy(self.model, self.eval_env, n_states=self.n_states, k=self.k, scale=self.scale, seed=self.seed)
+        is_best = entropy > max(self.entropies, default=-np.inf)
         self.timesteps.append(self.num_timesteps)
         self.entropies.append(entropy)
+        if self.log_path is not None:
+            np.savez(os.path.join(self.log_path, "evaluations.npz"), timesteps=self.timesteps, state_entropy=self.entropies)
+        if is_best and self.best_model_save_path is not None:
+            self.model.save(os.path.join(self.best_model_save_path, "best_model"))
         if self.verbose >= 1:
             print(f"Eval num_timesteps={self.num_timesteps}, state entropy={entropy:.3f}")
         self.logger.record("eval/state_entropy", entropy)

@@ -144,10 +144,18 @@ def test_urlb_env_uses_its_domain_scale():
 def test_callback_logs_state_entropy(tmp_path):
     model = _tiny_sac()
     model.set_logger(configure(str(tmp_path), ["csv"]))
-    callback = EntropyEvalCallback(env_id=TINY_ENV, eval_freq=200, n_states=200, k=5, scale="none", verbose=0)
+    folder = tmp_path / "eval"
+    callback = EntropyEvalCallback(
+        env_id=TINY_ENV, eval_freq=200, n_states=200, k=5, scale="none", best_model_save_path=str(folder), log_path=str(folder), verbose=0
+    )
     model.learn(400, callback=callback)
     assert callback.timesteps == [200, 400]
     assert all(math.isfinite(value) for value in callback.entropies)
+    # As EvalCallback keeps them, for rl_zoo3's enjoy --load-best.
+    evaluations = np.load(folder / "evaluations.npz")
+    assert evaluations["timesteps"].tolist() == [200, 400]
+    assert evaluations["state_entropy"].tolist() == callback.entropies
+    assert SAC.load(folder / "best_model.zip", buffer_size=1).num_timesteps == 200 + 200 * int(np.argmax(callback.entropies))
     lines = (tmp_path / "progress.csv").read_text().splitlines()
     header = lines[0].split(",")
     column = header.index("eval/state_entropy")

@@ -21,6 +21,7 @@ from torch import nn
 
 from sb3_semdice.common.density import RunningMean, RunningRMS, RunningStd
 from sb3_semdice.common.torch_layers import FlattenDictExtractor
+from sb3_semdice.common.validation import is_int, is_real
 
 
 def create_state_function_net(features_dim: int, net_arch: list[int]) -> nn.Sequential:
@@ -114,6 +115,9 @@ class SEMDICEPolicy(SACPolicy):
         actor_std: float | None = None,
     ):
         _check_observation_space(observation_space, features_extractor_class)
+        _check_network_arguments(state_net_arch, n_critics)
+        if actor_std is not None and not (is_real(actor_std) and math.isfinite(actor_std)):
+            raise TypeError(f"actor_std must be a positive float (or None to learn the std), got {actor_std!r}.")
         if actor_std is not None and not actor_std > 0:
             raise ValueError(f"actor_std must be > 0 (or None to learn the std), got {actor_std}.")
         if actor_std is not None and use_sde:
@@ -211,6 +215,18 @@ class SEMDICEPolicy(SACPolicy):
         super().set_training_mode(mode)
         self.nu_net.set_training_mode(mode)
         self.mu_net.set_training_mode(mode)
+
+
+def _check_network_arguments(state_net_arch: Any, n_critics: Any) -> None:
+    """Refuse what would otherwise fail deep inside torch, or build no network at all."""
+    if state_net_arch is not None and not (
+        isinstance(state_net_arch, (list, tuple)) and len(state_net_arch) > 0 and all(is_int(width) and width > 0 for width in state_net_arch)
+    ):
+        raise TypeError(
+            f"state_net_arch must be a non-empty list of positive ints (the hidden layer sizes of nu and mu), got {state_net_arch!r}."
+        )
+    if not (is_int(n_critics) and n_critics >= 1):
+        raise ValueError(f"n_critics must be an int >= 1 (the number of Q networks), got {n_critics!r}.")
 
 
 def _check_observation_space(observation_space: spaces.Space, features_extractor_class: type) -> None:
