@@ -1,3 +1,4 @@
+import math
 import pytest
 import torch as th
 
@@ -40,7 +41,8 @@ def test_log_relu_f_prime_inv_is_stable(name):
     (grad,) = th.autograd.grad(values.sum(), y)
     assert th.isfinite(values).all() and th.isfinite(grad).all()
     ratio = divergence.ratio(y.detach())
-    safe = (ratio > 1e-3) & th.isfinite(ratio)
+    # KL's ratio is clamped against float32 overflow at exp(50); its log is not.
+    safe = (ratio > 1e-3) & (y.detach() < 50)
     th.testing.assert_close(values[safe].detach(), th.log(ratio[safe]))
 
 
@@ -63,3 +65,16 @@ def test_f_is_zero_at_one_and_convex():
 def test_unknown_divergence_lists_the_valid_ones():
     with pytest.raises(ValueError, match="soft_chisq"):
         get_f_divergence("hellinger")
+
+
+def test_kl_conjugate_stays_finite_and_convex_in_float32():
+    kl = get_f_divergence("kl")
+    y = th.tensor([0.0, 10.0, 51.0, 100.0, 200.0], dtype=th.float32, requires_grad=True)
+    values = kl.f_star_plus(y)
+    (grad,) = th.autograd.grad(values.sum(), y)
+    assert th.isfinite(values).all() and th.isfinite(grad).all()
+    # Exact below the clamp, the tangent above it, and the slope is the (clamped) ratio throughout.
+    th.testing.assert_close(values[:2], th.exp(y[:2].detach() - 1))
+    th.testing.assert_close(grad, kl.ratio(y.detach()))
+    assert float(values[4] - values[3]) == pytest.approx(100 * math.exp(50), rel=1e-5)
+    assert (th.diff(grad) >= 0).all()

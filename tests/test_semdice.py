@@ -26,13 +26,16 @@ LOGGED = [
     "log_partition_term",
     "mean_e",
     "mean_w",
-    "zero_w_fraction",
+    "w_ess",
+    "proposal_ess",
     "f_divergence",
     "q_loss",
     "actor_loss",
     "ent_coef",
     "alpha",
-    "entropy_estimate",
+    "dual_state_entropy",
+    "log_density_std",
+    "density_dim",
 ]
 
 
@@ -54,7 +57,8 @@ def test_learns_on_pendulum_and_logs_every_diagnostic(f_divergence, initial_stat
     logged = model.logger.name_to_value
     parts = logged["train/initial_state_term"] + logged["train/divergence_term"] + logged["train/log_partition_term"]
     assert logged["train/dual_loss"] == pytest.approx(parts, rel=1e-4, abs=1e-4)
-    assert 0.0 <= logged["train/zero_w_fraction"] <= 1.0
+    for fraction in ("w_ess", "proposal_ess"):
+        assert 1 / TINY["batch_size"] - 1e-6 <= logged[f"train/{fraction}"] <= 1.0 + 1e-6
 
 
 def test_learns_on_shimmy_walker_with_dict_observations():
@@ -106,7 +110,7 @@ def test_knn_standardize_makes_the_density_blind_to_each_dimension_scale(knn_sta
     log_densities = []
     for batch in (observations, stretched):
         model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_standardize=knn_standardize, **TINY)
-        log_densities.append(model._log_density(batch)[0])
+        log_densities.append(model._log_density(batch).log_density)
     if knn_standardize:
         th.testing.assert_close(log_densities[0], log_densities[1], atol=1e-3, rtol=1e-4)
     else:
@@ -117,9 +121,9 @@ def test_knn_standardize_makes_the_density_blind_to_each_dimension_scale(knn_sta
 def test_knn_dim_sets_the_density_exponent(knn_dim, expected):
     observations = th.as_tensor(np.random.default_rng(0).normal(size=(256, 3)), dtype=th.float32)
     model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=knn_dim, **TINY)
-    log_density, dim = model._log_density(observations)
+    log_density, dim, _ = model._log_density(observations)
     assert float(dim) == expected
-    reference = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=1, **TINY)._log_density(observations)[0]
+    reference = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=1, **TINY)._log_density(observations).log_density
     th.testing.assert_close(log_density, expected * reference)
 
 
@@ -128,7 +132,7 @@ def test_knn_dim_intrinsic_finds_a_plane_in_three_dimensions(tmp_path):
     plane = np.zeros((256, 3))
     plane[:, :2] = generator.uniform(-1, 1, size=(256, 2))
     model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim="intrinsic", **TINY)
-    _, dim = model._log_density(th.as_tensor(plane, dtype=th.float32))
+    dim = model._log_density(th.as_tensor(plane, dtype=th.float32)).dim
     assert 1.6 < float(dim) < 2.4
     model.learn(100)
     assert "train/density_dim" in model.logger.name_to_value
@@ -262,7 +266,7 @@ def test_image_observations_with_mlp_policy_are_refused():
             self.observation_space = spaces.Box(0, 255, (32, 32, 3), np.uint8)
 
     with pytest.raises(ValueError, match="state-based.*images"):
-        SEMDICE("MlpPolicy", ImageEnv(), buffer_size=100)
+        SEMDICE("MlpPolicy", ImageEnv(), buffer_size=256)
 
 
 def test_dict_observations_with_mlp_policy_point_to_multi_input_policy():
@@ -270,13 +274,17 @@ def test_dict_observations_with_mlp_policy_point_to_multi_input_policy():
         SEMDICE("MlpPolicy", EpisodeMarkerEnv(dict_observations=True))
 
 
-def test_nan_in_a_loss_names_the_term_and_the_update():
+def test_nan_in_a_loss_names_the_term_and_the_update_and_changes_no_weight():
     model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
     model.learn(70)
     with th.no_grad():
         model.mu_net.value_net[-1].bias.fill_(float("nan"))
-    with pytest.raises(FloatingPointError, match=r"dual loss is nan at update \d+"):
+    before = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
+    with pytest.raises(FloatingPointError, match=r"dual loss's f-divergence term is nan at update 7 \(env step 70\)"):
         model.train(gradient_steps=1, batch_size=32)
+    for name, parameter in model.policy.named_parameters():
+        assert th.equal(parameter, before[name]) or th.isnan(before[name]).any(), name
+        assert th.isfinite(parameter).all() or name == "mu_net.value_net.5.bias", name
 
 
 @pytest.mark.parametrize("domain", ["walker", "quadruped", "jaco"])

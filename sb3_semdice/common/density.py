@@ -15,27 +15,64 @@ from torch import nn
 _MIN_RMS = 1e-8
 
 
-def knn_distances(points: th.Tensor, k: int, reference: th.Tensor | None = None, chunk_size: int = 4096) -> th.Tensor:
+def row_keys(points: th.Tensor) -> th.Tensor:
+    """
+    One number per row that is equal for identical rows: a random projection in float64, which
+    for rows that differ coincides with probability 0. A fixed local generator keeps the global
+    random streams untouched.
+
+    :param points: The points, shape [N, dim].
+    :return: The keys, shape [N].
+    """
+    generator = th.Generator().manual_seed(0)
+    projection = th.randn(points.shape[1], generator=generator, dtype=th.float64).to(points.device)
+    return points.to(th.float64) @ projection
+
+
+def knn_distances(
+    points: th.Tensor,
+    k: int,
+    reference: th.Tensor | None = None,
+    chunk_size: int = 4096,
+    exclude_duplicates: bool = False,
+) -> th.Tensor:
     """
     Euclidean distances from each point to its ``k`` nearest neighbours.
+
+    The points are centred first: ``cdist``'s matrix-product path computes |x|^2 + |y|^2 - 2 x.y,
+    which cancels catastrophically when the data sit far from the origin.
 
     :param points: Query points, shape [N, dim].
     :param k: Number of neighbours.
     :param reference: Points to search among, shape [M, dim]. ``None`` searches among
         ``points`` themselves and excludes each point's zero distance to itself.
     :param chunk_size: Query rows per ``cdist`` call, which bounds memory at chunk_size x M.
+    :param exclude_duplicates: Only without ``reference``: exact copies of a point are not its
+        neighbours either. A batch sampled with replacement holds copies, and their zero distance
+        would make the density at each copy infinite. A point with fewer than ``k`` distinct others
+        gets the largest distance in the sample for the missing neighbours.
     :return: Distances sorted ascending, shape [N, k].
     """
     leave_one_out = reference is None
+    if exclude_duplicates and not leave_one_out:
+        raise ValueError("exclude_duplicates applies to a search among the points themselves (reference=None).")
     reference = points if reference is None else reference
-    needed = k + 1 if leave_one_out else k
-    if reference.shape[0] < needed:
-        raise ValueError(f"k={k} nearest neighbours need at least {needed} points, got {reference.shape[0]}.")
+    needed = k + 1 if leave_one_out and not exclude_duplicates else k
+    if reference.shape[0] < k + int(leave_one_out):
+        raise ValueError(f"k={k} nearest neighbours need at least {k + int(leave_one_out)} points, got {reference.shape[0]}.")
+    centre = reference.mean(dim=0)
+    points, reference = points - centre, reference - centre
+    keys = row_keys(points) if exclude_duplicates else None
     chunks = []
     for start in range(0, points.shape[0], chunk_size):
         distances = th.cdist(points[start : start + chunk_size], reference)
+        if keys is not None:
+            distances = distances.masked_fill(keys[start : start + chunk_size, None] == keys[None, :], math.inf)
         chunks.append(th.topk(distances, needed, dim=1, largest=False).values)
     nearest = th.cat(chunks)
+    if exclude_duplicates:
+        missing = th.isinf(nearest)
+        return th.where(missing, nearest.masked_fill(missing, 0.0).max(), nearest)
     # The query itself is its own nearest neighbour at distance 0 (or ties with a duplicate, also 0).
     return nearest[:, 1:] if leave_one_out else nearest
 
@@ -46,6 +83,10 @@ def knn_log_density(mean_distances: th.Tensor, dim: th.Tensor | float, scale: th
 
     A k-NN density estimate is proportional to r^-dim, with r the distance to the
     neighbours; ``scale`` (a running RMS of r) makes ``shift`` a relative floor.
+
+    The exponent tempers the estimate: on data that fill m < ``dim`` dimensions r scales as
+    p^(-1/m), so this returns (dim / m) log p, the log of p^(dim/m). Used as SEMDICE's proposal it
+    adds a novelty bonus (dim/m - 1) E[-log p] to the objective; ``dim = m`` removes it.
 
     :param mean_distances: Mean distance to the k nearest neighbours, shape [N].
     :param dim: Dimension of the space the distances live in (or of the manifold the points fill).
@@ -61,6 +102,24 @@ def log_unit_ball_volume(dim: int) -> float:
     return 0.5 * dim * math.log(math.pi) - math.lgamma(0.5 * dim + 1)
 
 
+def kozachenko_leonenko_log_density(kth_distances: th.Tensor, dim: int, k: int, n: int) -> th.Tensor:
+    """
+    Kozachenko-Leonenko log-density at each point of a sample, in the units of the distances:
+    log p_i = psi(k) - psi(n) - log V_dim - dim * log eps_i, with eps_i the distance from point i
+    to its k-th nearest neighbour among the others. Minus its mean is the KL entropy estimate.
+
+    :param kth_distances: eps_i, shape [N].
+    :param dim: Dimension of the space the points live in.
+    :param k: Which neighbour eps_i is.
+    :param n: Sample size the neighbours were found in.
+    :return: The log-densities, shape [N].
+    """
+    digamma = th.special.digamma
+    constant = digamma(th.tensor(float(k), dtype=th.float64)) - digamma(th.tensor(float(n), dtype=th.float64))
+    constant = float(constant) - log_unit_ball_volume(dim)
+    return constant - dim * th.log(kth_distances.clamp(min=th.finfo(kth_distances.dtype).tiny))
+
+
 def kozachenko_leonenko_entropy(points: th.Tensor, k: int = 12) -> float:
     """
     Kozachenko-Leonenko k-NN estimate of the differential entropy (nats) of a sample.
@@ -74,10 +133,37 @@ def kozachenko_leonenko_entropy(points: th.Tensor, k: int = 12) -> float:
     """
     points = points.double()
     n, dim = points.shape
-    kth = knn_distances(points, k)[:, -1].clamp(min=1e-300)
-    digamma = th.special.digamma
-    n_t, k_t = th.tensor(float(n)), th.tensor(float(k))
-    return float(digamma(n_t) - digamma(k_t) + log_unit_ball_volume(dim) + dim * th.log(kth).mean())
+    kth = knn_distances(points, k)[:, -1]
+    return float(-kozachenko_leonenko_log_density(kth, dim, k, n).mean())
+
+
+def weighted_entropy(log_weights: th.Tensor, log_density: th.Tensor) -> th.Tensor:
+    """
+    Entropy of the distribution q = rho * p that reweights a sample of p, from the sample alone:
+    H(q) = -E_p[rho (log rho + log p)], with rho the self-normalised weights (mean 1).
+
+    With uniform weights it is -mean(log p), so with Kozachenko-Leonenko log-densities it is
+    the sample's KL entropy estimate.
+
+    :param log_weights: Unnormalised log rho_i, shape [N].
+    :param log_density: log p at each sample point, in fixed units, shape [N].
+    :return: The estimate, a scalar tensor.
+    """
+    log_rho = th.log_softmax(log_weights, dim=0) + math.log(log_weights.shape[0])
+    return -(log_rho.exp() * (log_rho + log_density)).mean()
+
+
+def effective_sample_fraction(log_weights: th.Tensor) -> th.Tensor:
+    """
+    Kish's effective sample size of the weights exp(log_weights), (sum w)^2 / sum w^2, as a fraction
+    of the sample size: 1 for uniform weights, 1/N when one sample holds all the mass. Computed from
+    the logs, so weights far beyond float range and weights of exactly 0 (log -inf) are fine.
+
+    :param log_weights: log w_i, shape [N], not all -inf.
+    :return: The fraction, a scalar tensor in [1/N, 1].
+    """
+    log_size = 2 * th.logsumexp(log_weights, dim=0) - th.logsumexp(2 * log_weights, dim=0)
+    return th.exp(log_size - math.log(log_weights.shape[0]))
 
 
 def inverse_intrinsic_dimension(distances: th.Tensor) -> th.Tensor:

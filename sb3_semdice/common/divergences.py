@@ -27,6 +27,9 @@ TensorFn = Callable[[th.Tensor], th.Tensor]
 
 # The chi-square ratio w = y + 1 can be exactly 0; its log is clamped there.
 _MIN_RATIO = 1e-6
+# KL's ratio exp(y - 1) overflows float32 past y - 1 = 88; a ratio of e^50 ~ 5e21 already means
+# "all of the mass here", and sums of a batch of them still fit.
+_MAX_KL_EXPONENT = 50.0
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,15 @@ def _kl_f(x: th.Tensor) -> th.Tensor:
 
 
 def _kl_f_prime_inv(y: th.Tensor) -> th.Tensor:
-    return th.exp(y - 1)
+    return th.exp((y - 1).clamp(max=_MAX_KL_EXPONENT))
+
+
+def _kl_f_star_plus(y: th.Tensor) -> th.Tensor:
+    # Beyond the clamp the conjugate continues along its tangent, so it stays convex, finite in
+    # float32 and differentiable with the clamped ratio as its slope.
+    exponent = y - 1
+    clamped = exponent.clamp(max=_MAX_KL_EXPONENT)
+    return th.exp(clamped) * (1 + exponent - clamped)
 
 
 def _kl_log_relu_f_prime_inv(y: th.Tensor) -> th.Tensor:
@@ -103,8 +114,8 @@ F_DIVERGENCES: dict[str, FDivergence] = {
         "soft_chisq", _soft_chisq_f, _soft_chisq_f_prime_inv, _soft_chisq_f_star_plus, _soft_chisq_log_relu_f_prime_inv
     ),
     "chisq": FDivergence("chisq", _chisq_f, _chisq_f_prime_inv, _chisq_f_star_plus, _chisq_log_relu_f_prime_inv),
-    # For KL the conjugate over x >= 0 equals (f')^-1: both are exp(y - 1).
-    "kl": FDivergence("kl", _kl_f, _kl_f_prime_inv, _kl_f_prime_inv, _kl_log_relu_f_prime_inv),
+    # For KL the conjugate over x >= 0 equals (f')^-1: both are exp(y - 1), up to the overflow clamp.
+    "kl": FDivergence("kl", _kl_f, _kl_f_prime_inv, _kl_f_star_plus, _kl_log_relu_f_prime_inv),
 }
 
 

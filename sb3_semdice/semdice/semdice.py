@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import io
+import json
 import math
+import os
+import pickle
+import warnings
+import zipfile
+import zlib
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common import buffers as sb3_buffers
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -17,8 +25,17 @@ from stable_baselines3.sac.policies import Actor
 from torch.nn import functional as F
 
 from sb3_semdice.common.buffers import DICEReplayBuffer, DictDICEReplayBuffer, _EpisodeStartTracker
-from sb3_semdice.common.density import inverse_intrinsic_dimension, knn_distances, knn_log_density
+from sb3_semdice.common.density import (
+    effective_sample_fraction,
+    inverse_intrinsic_dimension,
+    knn_distances,
+    knn_log_density,
+    kozachenko_leonenko_log_density,
+    weighted_entropy,
+)
 from sb3_semdice.common.divergences import get_f_divergence
+from sb3_semdice.common.validation import is_int, is_real
+from sb3_semdice.semdice.dual import LogDensity, dual_terms
 from sb3_semdice.semdice.policies import MlpPolicy, MultiInputPolicy, SEMDICEPolicy, StateFunction
 
 SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
@@ -26,28 +43,31 @@ SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 INITIAL_STATE_MODES = ("data", "p0")
 KNN_DIM_MODES = ("observation", "intrinsic")
 
-# What each update records; the losses come first and are checked for NaN/inf.
-_LOSS_TERMS = {
-    "dual_loss": "dual loss",
+# What each update records, by name; train() logs the mean over its updates under train/.
+_DUAL_RECORDS = (
+    "dual_loss",
+    "initial_state_term",
+    "divergence_term",
+    "log_partition_term",
+    "mean_e",
+    "mean_w",
+    "f_divergence",
+    "w_ess",
+    "proposal_ess",
+    "dual_state_entropy",
+)
+_RECORDED = (*_DUAL_RECORDS, "q_loss", "actor_loss", "log_density_std", "density_dim", "ent_coef", "alpha")
+# How an error names each checked term.
+_TERMS = {
     "initial_state_term": "dual loss's initial-state term",
     "divergence_term": "dual loss's f-divergence term",
     "log_partition_term": "dual loss's log-sum-exp term",
+    "dual_loss": "dual loss",
     "q_loss": "Q loss",
     "actor_loss": "actor loss",
+    "ent_coef_loss": "entropy coefficient's loss",
+    "alpha_loss": "alpha's loss",
 }
-_DIAGNOSTICS = (
-    "mean_e",
-    "mean_w",
-    "zero_w_fraction",
-    "f_divergence",
-    "entropy_estimate",
-    "log_density_mean",
-    "log_density_std",
-    "density_dim",
-    "ent_coef",
-    "alpha",
-)
-_RECORDED = (*_LOSS_TERMS, *_DIAGNOSTICS)
 
 
 def _parse_auto(value: float | str, name: str) -> tuple[bool, float]:
@@ -60,12 +80,86 @@ def _parse_auto(value: float | str, name: str) -> tuple[bool, float]:
                 initial = float(value[len("auto_") :])
             except ValueError:
                 initial = -1.0
-            if initial > 0:
+            if math.isfinite(initial) and initial > 0:
                 return True, initial
         raise ValueError(f"{name}={value!r} is not understood: pass a positive float, 'auto' or 'auto_<initial value>'.")
-    if not float(value) > 0:
-        raise ValueError(f"{name} must be > 0, got {value}: pass a positive float, or 'auto' to learn it.")
+    if not is_real(value):
+        raise TypeError(f"{name} must be a positive float, 'auto' or 'auto_<initial value>', got {value!r}.")
+    _check_positive(value, name, fix="pass a positive float, or 'auto' to learn it")
     return False, float(value)
+
+
+def _check_positive(value: Any, name: str, fix: str) -> None:
+    """Refuse anything but a finite real number > 0, with ``fix`` as the advice."""
+    if not is_real(value):
+        raise TypeError(f"{name} must be a float, got {value!r}: {fix}.")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be > 0 and finite, got {value}: {fix}.")
+
+
+def _check_int(value: Any, name: str, minimum: int) -> None:
+    if not is_int(value):
+        raise TypeError(f"{name} must be an int, got {value!r}.")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}.")
+
+
+def _check_target_entropy(target_entropy: Any) -> None:
+    if isinstance(target_entropy, str):
+        if target_entropy != "auto":
+            raise ValueError(f"target_entropy={target_entropy!r} is not understood: pass a float or 'auto' (-dim(A)).")
+    elif not (is_real(target_entropy) and math.isfinite(target_entropy)):
+        raise TypeError(f"target_entropy must be a finite float or 'auto' (-dim(A)), got {target_entropy!r}.")
+
+
+def _unsupported_action_space(action_space: spaces.Space) -> ValueError:
+    return ValueError(
+        f"SEMDICE needs a continuous (Box) action space, got {action_space}: its actor is a squashed "
+        "Gaussian. For finite state and action spaces, solve the problem exactly with sb3_semdice.tabular.semdice."
+    )
+
+
+def _saved_by(data: Any) -> str:
+    """The algorithm an SB3 zip was saved by, read from its ``data``'s policy module (``stable_baselines3.sac.policies``: SAC)."""
+    policy_class = data.get("policy_class") if isinstance(data, dict) else None
+    module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
+    if module == "stable_baselines3.common.policies":
+        return "PPO" if "clip_range" in data else "A2C"
+    parts = module.split(".")
+    if len(parts) >= 2 and parts[-1] == "policies":
+        return "TD3 or DDPG" if parts[-2] == "td3" else parts[-2].upper()
+    return f"an algorithm whose policy is defined in {module!r}" if module else "an unknown algorithm"
+
+
+def _check_model_file(path: str | os.PathLike) -> str:
+    """
+    Refuse, naming the file, a model zip that SB3 would fail to read with an error about something
+    else: a missing, truncated or corrupted file, one without ``data`` or ``policy.pth``, or one
+    saved by another algorithm.
+
+    :param path: The path as given to ``load`` (SB3 adds ``.zip`` when it is missing).
+    :return: The path of the file.
+    """
+    name = os.fspath(path)
+    if not os.path.isfile(name) and os.path.isfile(f"{name}.zip"):
+        name = f"{name}.zip"
+    if not os.path.isfile(name):
+        raise FileNotFoundError(f"No SEMDICE model at {name!r} (nor at {name + '.zip'!r}).")
+    try:
+        with zipfile.ZipFile(name) as archive:
+            missing = [member for member in ("data", "policy.pth") if member not in archive.namelist()]
+            if missing:
+                raise ValueError(
+                    f"{name} is not a whole SB3 model zip: it has no {' and no '.join(missing)}. It is truncated, "
+                    "or SEMDICE.save did not write it."
+                )
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, zlib.error, EOFError, json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{name} cannot be read as a model zip ({error}): it is truncated or corrupted. Save the model again.") from error
+    algorithm = _saved_by(data)
+    if not algorithm.startswith("SEMDICE"):
+        raise ValueError(f"{name} holds a model saved by {algorithm}, not SEMDICE: load it with that algorithm's load().")
+    return name
 
 
 def _gradient_penalty(state_function: StateFunction, features: th.Tensor, threshold: float) -> th.Tensor:
@@ -84,6 +178,37 @@ def _gradient_penalty(state_function: StateFunction, features: th.Tensor, thresh
 def _set_requires_grad(modules: list[th.nn.Module], requires_grad: bool) -> None:
     for module in modules:
         module.requires_grad_(requires_grad)
+
+
+# SB3 >= 2.6 ships an n-step buffer; older versions have none to refuse.
+_N_STEP_BUFFERS = tuple(cls for cls in (getattr(sb3_buffers, "NStepReplayBuffer", None),) if cls is not None)
+
+
+def _check_observation_finite(observation: Any, what: str, step: int, env_index: int | None = None) -> None:
+    """
+    Raise if an observation (an array or a dict of arrays) holds NaN or inf, naming the env: the
+    given ``env_index``, or else the row, one per env.
+    """
+    arrays = observation.items() if isinstance(observation, dict) else [(None, observation)]
+    for key, array in arrays:
+        bad = ~np.isfinite(np.asarray(array, dtype=np.float64))
+        if not bad.any():
+            continue
+        if env_index is None:
+            env_index = int(np.argwhere(bad.reshape(bad.shape[0], -1))[0, 0]) if bad.ndim else 0
+        where = f" (key {key!r})" if key is not None else ""
+        raise FloatingPointError(
+            f"SEMDICE: {what}{where} of env {env_index} holds NaN or inf at env step {step}: SEMDICE's k-NN density and "
+            "networks need finite states. Fix the env, or wrap it (e.g. clip or replace non-finite values)."
+        )
+
+
+def _gradient_norm(optimizer: th.optim.Optimizer) -> th.Tensor:
+    """The norm of all of an optimizer's gradients together: NaN or inf if any entry is."""
+    gradients = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+    if not gradients:
+        return th.zeros((), device=optimizer.param_groups[0]["params"][0].device)
+    return th.linalg.vector_norm(th.stack(th._foreach_norm(gradients)))
 
 
 def _concat_observations(*observations: PyTorchObs) -> PyTorchObs:
@@ -122,6 +247,8 @@ class SEMDICE(OffPolicyAlgorithm):
     :param alpha: Weight of the f-divergence to the data, alpha > 0, or ``"auto"`` (``"auto_<init>"``)
         to tune it so that the f-divergence of w stays at ``target_divergence``.
     :param target_divergence: Target of E_D[f(w)] when ``alpha="auto"``.
+    :param min_alpha: Floor of a tuned alpha: alpha falls while w stays near 1, and a small alpha
+        makes e / alpha, hence w and the actor's objective, swing wildly.
     :param f_divergence: ``"soft_chisq"`` (default), ``"chisq"`` or ``"kl"``.
     :param initial_state: How the dual's initial-state term is estimated: ``"data"``
         (mean of nu(s) - gamma nu(s') over the batch, the authors' default, valid when the
@@ -137,8 +264,11 @@ class SEMDICE(OffPolicyAlgorithm):
     :param knn_standardize: Divide each observation dimension by its running standard deviation
         before the k-NN search, so that every dimension counts alike in the distances; otherwise
         the dimensions with the largest raw spread (e.g. joint velocities) decide them.
-    :param ent_coef: Coefficient of the actor's entropy bonus, which keeps the policy stochastic:
-        a float, or ``"auto"`` (``"auto_<init>"``) to tune it to ``target_entropy`` as SAC does.
+    :param ent_coef: Weight of log pi in the actor's loss E_pi[ent_coef log pi - log w]. The optimal
+        policy is pi* ∝ pi_D w, and the actor's loss is the information projection onto it,
+        E_pi[log pi - log w - log pi_D]; for a uniform behaviour policy pi_D that is ``ent_coef=1``,
+        the default. A float, or ``"auto"`` (``"auto_<init>"``) to tune it to ``target_entropy`` as
+        SAC does (SAC's heuristic for reward tasks, not SEMDICE's objective).
     :param target_entropy: Target policy entropy for ``ent_coef="auto"``; ``"auto"`` is -dim(A).
     :param nu_grad_penalty: Weight of a gradient penalty on nu (0 disables it).
     :param mu_grad_penalty: Weight of a gradient penalty on mu (0 disables it).
@@ -182,13 +312,14 @@ class SEMDICE(OffPolicyAlgorithm):
         optimize_memory_usage: bool = False,
         alpha: float | str = 0.5,
         target_divergence: float = 0.1,
+        min_alpha: float = 0.01,
         f_divergence: str = "soft_chisq",
         initial_state: str = "data",
         knn_k: int = 6,
         knn_shift: float = 1e-6,
         knn_dim: int | str = "observation",
         knn_standardize: bool = False,
-        ent_coef: float | str = "auto",
+        ent_coef: float | str = 1.0,
         target_entropy: float | str = "auto",
         nu_grad_penalty: float = 0.0,
         mu_grad_penalty: float = 0.0,
@@ -207,53 +338,84 @@ class SEMDICE(OffPolicyAlgorithm):
         get_f_divergence(f_divergence)
         _parse_auto(alpha, "alpha")
         _parse_auto(ent_coef, "ent_coef")
+        if not (is_real(gamma) and 0 < gamma <= 1):
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}.")
+        _check_positive(target_divergence, "target_divergence", fix="the f-divergence that alpha='auto' holds w at")
+        _check_target_entropy(target_entropy)
+        _check_positive(min_alpha, "min_alpha", fix="the floor of a tuned alpha, e.g. 0.01")
         if initial_state not in INITIAL_STATE_MODES:
             raise ValueError(f"initial_state={initial_state!r} is not one of {INITIAL_STATE_MODES}.")
-        if knn_k < 1:
-            raise ValueError(f"knn_k must be at least 1, got {knn_k}.")
+        _check_int(knn_k, "knn_k", minimum=1)
+        if not isinstance(knn_standardize, (bool, np.bool_)):
+            raise TypeError(f"knn_standardize must be a bool, got {knn_standardize!r}.")
         if isinstance(knn_dim, str):
             if knn_dim not in KNN_DIM_MODES:
                 raise ValueError(f"knn_dim={knn_dim!r} is not one of {KNN_DIM_MODES} or a positive int.")
             if knn_dim == "intrinsic" and knn_k < 2:
                 raise ValueError('knn_dim="intrinsic" estimates the dimension from >= 2 neighbours: set knn_k >= 2.')
-        elif not (isinstance(knn_dim, (int, np.integer)) and knn_dim > 0):
+        elif not (is_int(knn_dim) and knn_dim > 0):
             raise ValueError(f"knn_dim must be {' or '.join(map(repr, KNN_DIM_MODES))} or a positive int, got {knn_dim!r}.")
+        _check_int(batch_size, "batch_size", minimum=1)
+        _check_int(buffer_size, "buffer_size", minimum=1)
+        _check_int(learning_starts, "learning_starts", minimum=0)
         if batch_size <= knn_k:
             raise ValueError(
                 f"batch_size={batch_size} must exceed knn_k={knn_k}: the k-NN density of each batch state needs "
                 "knn_k other states in the batch. Raise batch_size or lower knn_k."
             )
+        if buffer_size < batch_size:
+            raise ValueError(
+                f"buffer_size={buffer_size} is smaller than batch_size={batch_size}: every batch would repeat stored "
+                "transitions. Raise buffer_size or lower batch_size."
+            )
+        if learning_starts < batch_size:
+            warnings.warn(
+                f"learning_starts={learning_starts} is below batch_size={batch_size}: the first updates draw batches of "
+                f"{batch_size} from fewer stored transitions, mostly repeats, on which the in-batch k-NN density "
+                "degenerates. Set learning_starts >= batch_size.",
+                UserWarning,
+                stacklevel=2,
+            )
         if min(nu_grad_penalty, mu_grad_penalty) < 0:
             raise ValueError("nu_grad_penalty and mu_grad_penalty must be >= 0.")
 
-        super().__init__(
-            policy,
-            env,
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau=1.0,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            use_sde=use_sde,
-            sde_sample_freq=sde_sample_freq,
-            use_sde_at_warmup=use_sde_at_warmup,
-            support_multi_env=True,
-        )
+        try:
+            super().__init__(
+                policy,
+                env,
+                learning_rate,
+                buffer_size,
+                learning_starts,
+                batch_size,
+                tau=1.0,
+                gamma=gamma,
+                train_freq=train_freq,
+                gradient_steps=gradient_steps,
+                action_noise=action_noise,
+                replay_buffer_class=replay_buffer_class,
+                replay_buffer_kwargs=replay_buffer_kwargs,
+                optimize_memory_usage=optimize_memory_usage,
+                policy_kwargs=policy_kwargs,
+                stats_window_size=stats_window_size,
+                tensorboard_log=tensorboard_log,
+                verbose=verbose,
+                device=device,
+                seed=seed,
+                use_sde=use_sde,
+                sde_sample_freq=sde_sample_freq,
+                use_sde_at_warmup=use_sde_at_warmup,
+                supported_action_spaces=(spaces.Box,),
+                support_multi_env=True,
+            )
+        except AssertionError as error:
+            # SB3's own message for supported_action_spaces names no remedy.
+            action_space = getattr(self, "action_space", None)
+            if action_space is not None and not isinstance(action_space, spaces.Box):
+                raise _unsupported_action_space(action_space) from error
+            raise
         self.alpha = alpha
         self.target_divergence = target_divergence
+        self.min_alpha = min_alpha
         self.f_divergence = f_divergence
         self.initial_state = initial_state
         self.knn_k = knn_k
@@ -274,10 +436,11 @@ class SEMDICE(OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
-        if not isinstance(self.action_space, spaces.Box):
+        if self.replay_buffer_class is not None and issubclass(self.replay_buffer_class, _N_STEP_BUFFERS):
             raise ValueError(
-                f"SEMDICE needs a continuous (Box) action space, got {self.action_space}: its actor is a squashed "
-                "Gaussian. For finite state and action spaces, solve the problem exactly with sb3_semdice.tabular.semdice."
+                f"SEMDICE cannot learn from {self.replay_buffer_class.__name__}: its next state lies n steps ahead, while "
+                "SEMDICE's Bellman-flow residual e = mu(s) + gamma nu(s') - nu(s) needs the next state and would need mu at "
+                "every state in between. Use the default DICEReplayBuffer (replay_buffer_class=None)."
             )
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
@@ -331,129 +494,203 @@ class SEMDICE(OffPolicyAlgorithm):
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if env_resets and isinstance(self.replay_buffer, _EpisodeStartTracker):
             self.replay_buffer.mark_episode_starts()
+        self._check_parameters_finite()
+        _check_observation_finite(self._last_obs, "the first observation after reset", self.num_timesteps)
         return result
 
-    def _optimizers(self) -> list[th.optim.Optimizer]:
-        optimizers = [self.actor.optimizer, self.critic.optimizer, self.policy.dual_optimizer]
-        return optimizers + [opt for opt in (self.ent_coef_optimizer, self.alpha_optimizer) if opt is not None]
+    def _check_parameters_finite(self) -> None:
+        """Refuse to learn from weights that are already NaN or infinite, naming the network."""
+        for name, module in (("actor", self.actor), ("Q networks", self.critic), ("nu", self.nu_net), ("mu", self.mu_net)):
+            for parameter_name, parameter in module.named_parameters():
+                if not bool(th.isfinite(parameter).all()):
+                    raise FloatingPointError(
+                        f"SEMDICE: the {name}'s weights {parameter_name!r} hold NaN or inf before learning starts: load a "
+                        "saved model that is finite, or build a new one."
+                    )
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # A non-finite state in the buffer would poison every batch it enters: refuse it as it arrives.
+        _check_observation_finite(new_obs, "an observation from the env", self.num_timesteps)
+        for env_index, info in enumerate(infos):
+            if "terminal_observation" in info:
+                terminal = info["terminal_observation"]
+                _check_observation_finite(terminal, "a terminal observation", self.num_timesteps, env_index)
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[arg-type]
+
+    def _named_optimizers(self) -> dict[str, th.optim.Optimizer]:
+        """Every optimizer, by what it trains."""
+        optimizers = {"actor": self.actor.optimizer, "Q networks": self.critic.optimizer, "nu and mu": self.policy.dual_optimizer}
+        if self.ent_coef_optimizer is not None:
+            optimizers["entropy coefficient"] = self.ent_coef_optimizer
+        if self.alpha_optimizer is not None:
+            optimizers["alpha"] = self.alpha_optimizer
+        return optimizers
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         self.policy.set_training_mode(True)
-        self._update_learning_rate(self._optimizers())
-        records = []
+        self._update_learning_rate(list(self._named_optimizers().values()))
+        records: list[dict[str, th.Tensor]] = []
         for _ in range(gradient_steps):
+            if self.use_sde:
+                # A fresh noise matrix per step, as SAC does: the old one is part of the previous step's graph.
+                self.actor.reset_noise()
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             records.append(self._update(replay_data))
-        # One host synchronisation per call, not one per scalar per step.
-        values = th.stack(records).cpu().numpy()
-        self._check_finite(values)
-        self._n_updates += gradient_steps
+            self._n_updates += 1
+        means = th.stack([th.stack([record[name] for record in records]).mean() for name in _RECORDED]).cpu()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for name, column in zip(_RECORDED, values.T):
-            self.logger.record(f"train/{name}", float(column.mean()))
+        for name, value in zip(_RECORDED, means.tolist()):
+            self.logger.record(f"train/{name}", value)
 
-    def _update(self, replay_data: Any) -> th.Tensor:
-        """One gradient step on the dual, the Q networks, the actor and the temperatures."""
-        divergence = self.divergence
+    def _update(self, replay_data: Any) -> dict[str, th.Tensor]:
+        """
+        One gradient step of every part on one batch: the dual in nu and mu, the Q regression, the
+        actor, and the temperatures. Every loss is computed from the parameters as they were before
+        the step and all gradients are taken before any optimizer moves, so one finiteness check
+        (one host synchronisation) guards all of them and a non-finite loss never reaches a weight.
+        """
+        alpha, ent_coef = self._temperatures()
+        obs = replay_data.observations
+        density = self._log_density(obs)
+        dual = self._dual_loss(replay_data, density, alpha)
+        q_loss = self._q_loss(replay_data, dual)
+        actor = self._actor_loss(obs, dual["nu"], alpha, ent_coef)
+        temperature_losses = self._temperature_losses(actor["log_prob"], dual["f_divergence"])
+        losses = {"dual_loss": dual["dual_loss"], "q_loss": q_loss, "actor_loss": actor["actor_loss"], **temperature_losses}
+        parts = {name: dual[name] for name in ("initial_state_term", "divergence_term", "log_partition_term")}
+        self._backward_and_check(losses, parts)
+        for optimizer in self._named_optimizers().values():
+            optimizer.step()
+        self._clamp_alpha()
+        records = {
+            **{name: dual[name] for name in _DUAL_RECORDS},
+            "q_loss": q_loss,
+            "actor_loss": actor["actor_loss"],
+            "log_density_std": density.log_density.std(),
+            "density_dim": density.dim,
+            "ent_coef": ent_coef,
+            "alpha": alpha,
+        }
+        return {name: value.detach() for name, value in records.items()}
+
+    def _temperatures(self) -> tuple[th.Tensor, th.Tensor]:
+        """alpha and the actor's entropy coefficient for this step, as constants of its losses."""
         alpha = self.log_alpha.detach().exp()[0] if self.log_alpha is not None else self.alpha_tensor
         ent_coef = self.log_ent_coef.detach().exp()[0] if self.log_ent_coef is not None else self.ent_coef_tensor
+        return alpha, ent_coef
+
+    def _dual_loss(self, replay_data: Any, density: LogDensity, alpha: th.Tensor) -> dict[str, th.Tensor]:
+        """Steps 1-5: nu over the batch's states, next states (and first states) in one pass, mu, the dual."""
         obs, next_obs = replay_data.observations, replay_data.next_observations
         batch_size = replay_data.actions.shape[0]
-        not_done = 1.0 - replay_data.dones.flatten()
-
-        log_density, density_dim = self._log_density(obs)
-
-        # 1-2. Bellman residual e and the initial-state term, with nu evaluated in one pass.
         nu_inputs = [obs, next_obs] + ([replay_data.initial_observations] if self.initial_state == "p0" else [])
         nu_values = self.nu_net(_concat_observations(*nu_inputs)).flatten()
-        nu, next_nu = nu_values[:batch_size], nu_values[batch_size : 2 * batch_size]
-        mu = self.mu_net(obs).flatten()
-        discounted_next_nu = self.gamma * not_done * next_nu
-        e = mu + discounted_next_nu - nu
-        if self.initial_state == "p0":
-            initial_state_term = (1.0 - self.gamma) * nu_values[2 * batch_size :].mean()
-        else:
-            initial_state_term = (nu - discounted_next_nu).mean()
-        # 3-4. log sum_s exp(-mu(s)) as an importance-sampled integral with the data as proposal.
-        log_weights = -mu - log_density
-        log_partition_term = th.logsumexp(log_weights, dim=0) - math.log(batch_size)
-        divergence_term = alpha * divergence.f_star_plus(e / alpha).mean()
-        dual_loss = initial_state_term + divergence_term + log_partition_term
+        terms = dual_terms(
+            nu=nu_values[:batch_size],
+            next_nu=nu_values[batch_size : 2 * batch_size],
+            mu=self.mu_net(obs).flatten(),
+            not_done=1.0 - replay_data.dones.flatten(),
+            log_density=density.log_density,
+            alpha=alpha,
+            gamma=self.gamma,
+            divergence=self.divergence,
+            initial_nu=nu_values[2 * batch_size :] if self.initial_state == "p0" else None,
+        )
         if self.nu_grad_penalty > 0 or self.mu_grad_penalty > 0:
-            dual_loss = dual_loss + self._gradient_penalties(obs)
-        self.policy.dual_optimizer.zero_grad()
-        dual_loss.backward()
-        self.policy.dual_optimizer.step()
+            terms["dual_loss"] = terms["dual_loss"] + self._gradient_penalties(obs)
+        with th.no_grad():
+            log_w = self.divergence.log_relu_f_prime_inv(terms["e"] / alpha)
+            w = self.divergence.ratio(terms["e"] / alpha)
+            terms.update(
+                mean_e=terms["e"].mean(),
+                mean_w=w.mean(),
+                f_divergence=self.divergence.f(w).mean(),
+                w_ess=effective_sample_fraction(log_w),
+                proposal_ess=effective_sample_fraction(terms["log_weights"]),
+                dual_state_entropy=weighted_entropy(terms["log_weights"], density.fixed_units_log_density),
+            )
+        return terms
 
-        # 6. Q(s, a) regresses to mu(s) + gamma nu(s'), so that Q - nu extends e to unseen actions.
-        q_target = (mu + discounted_next_nu).detach().unsqueeze(1)
-        q_values = self.critic(obs, replay_data.actions)
-        q_loss = 0.5 * sum(F.mse_loss(q, q_target) for q in q_values)
-        self.critic.optimizer.zero_grad()
-        q_loss.backward()  # type: ignore[union-attr]
-        self.critic.optimizer.step()
+    def _q_loss(self, replay_data: Any, dual: dict[str, th.Tensor]) -> th.Tensor:
+        """Step 6: Q(s, a) regresses to mu(s) + gamma nu(s'), so that Q - nu extends e to unseen actions."""
+        q_target = (dual["mu"] + dual["discounted_next_nu"]).detach().unsqueeze(1)
+        q_values = self.critic(replay_data.observations, replay_data.actions)
+        return 0.5 * sum(F.mse_loss(q, q_target) for q in q_values)  # type: ignore[return-value]
 
-        # 7. The actor maximises log w(s, a~pi) plus its entropy. The Q heads are frozen meanwhile:
-        # the actor loss needs gradients through them, not for their weights.
+    def _actor_loss(self, obs: PyTorchObs, nu: th.Tensor, alpha: th.Tensor, ent_coef: th.Tensor) -> dict[str, th.Tensor]:
+        """
+        Step 7: the information projection of pi* ∝ pi_D w onto the actor,
+        min E_pi[ent_coef log pi - log w(s, a)], whose ent_coef is 1 for a uniform behaviour policy.
+        The Q heads enter frozen: the actor's gradient flows through them, not into their weights.
+        """
         actions_pi, log_prob = self.actor.action_log_prob(obs)
         _set_requires_grad(self.critic.q_networks, False)
         q_pi = th.min(th.cat(self.critic(obs, actions_pi), dim=1), dim=1).values
-        log_w_pi = divergence.log_relu_f_prime_inv((q_pi - nu.detach()) / alpha)
-        actor_loss = (ent_coef * log_prob - log_w_pi).mean()
-        self.actor.optimizer.zero_grad()
-        actor_loss.backward()
-        self.actor.optimizer.step()
         _set_requires_grad(self.critic.q_networks, True)
+        log_w_pi = self.divergence.log_relu_f_prime_inv((q_pi - nu.detach()) / alpha)
+        return {"actor_loss": (ent_coef * log_prob - log_w_pi).mean(), "log_prob": log_prob}
 
-        with th.no_grad():
-            w = divergence.ratio(e / alpha)
-            f_of_w = divergence.f(w).mean()
-            # Off-policy estimate of the target policy's state entropy from the same importance weights.
-            log_rho = th.log_softmax(log_weights, dim=0) + math.log(batch_size)
-            entropy_estimate = -(log_rho.exp() * (log_rho + log_density)).mean()
+    def _temperature_losses(self, log_prob: th.Tensor, f_divergence: th.Tensor) -> dict[str, th.Tensor]:
+        """
+        Step 8: ent_coef falls while the policy's entropy exceeds its target (SAC's rule), and alpha
+        rises while w strays further from the data than the target divergence allows.
+        """
+        losses = {}
+        if self.log_ent_coef is not None:
+            losses["ent_coef_loss"] = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy).mean())
+        if self.log_alpha is not None:
+            losses["alpha_loss"] = -(self.log_alpha * (f_divergence.detach() - self.target_divergence)).sum()
+        return losses
 
-        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy).mean())
-            self.ent_coef_optimizer.zero_grad()
-            ent_coef_loss.backward()
-            self.ent_coef_optimizer.step()
-        # 8. alpha rises when w strays further from the data than the target divergence allows.
-        if self.alpha_optimizer is not None and self.log_alpha is not None:
-            alpha_loss = -(self.log_alpha * (f_of_w - self.target_divergence))
-            self.alpha_optimizer.zero_grad()
-            alpha_loss.backward()
-            self.alpha_optimizer.step()
-
-        statistics = dict(
-            dual_loss=dual_loss,
-            initial_state_term=initial_state_term,
-            divergence_term=divergence_term,
-            log_partition_term=log_partition_term,
-            q_loss=q_loss,
-            actor_loss=actor_loss,
-            mean_e=e.mean(),
-            mean_w=w.mean(),
-            zero_w_fraction=(w == 0).float().mean(),
-            f_divergence=f_of_w,
-            entropy_estimate=entropy_estimate,
-            log_density_mean=log_density.mean(),
-            log_density_std=log_density.std(),
-            density_dim=density_dim,
-            ent_coef=ent_coef,
-            alpha=alpha,
+    def _backward_and_check(self, losses: dict[str, th.Tensor], parts: dict[str, th.Tensor]) -> None:
+        """
+        Take every loss's gradient, then, before any optimizer steps, raise if a loss, one of the
+        dual's ``parts`` or a gradient is NaN or infinite, naming the first such term. The losses'
+        graphs are disjoint (each reads the others' outputs detached), so one backward each gives
+        each optimizer its own gradient.
+        """
+        optimizers = self._named_optimizers()
+        for optimizer in optimizers.values():
+            optimizer.zero_grad()
+        for loss in losses.values():
+            loss.backward()
+        checked = {**parts, **losses}
+        names = [_TERMS[name] for name in checked] + [f"gradient of the {name}" for name in optimizers]
+        values = th.stack([*checked.values(), *(_gradient_norm(optimizer) for optimizer in optimizers.values())]).detach()
+        finite = th.isfinite(values)
+        if bool(finite.all()):
+            return
+        index = int((~finite).nonzero()[0, 0])
+        raise FloatingPointError(
+            f"SEMDICE: the {names[index]} is {float(values[index])} at update {self._n_updates + 1} "
+            f"(env step {self.num_timesteps}); this update changed no weight. Try a lower learning_rate, a larger "
+            "alpha, a larger knn_shift or the nu/mu gradient penalties; check the observations for huge values."
         )
-        return th.stack([statistics[name].detach() for name in _RECORDED])
+
+    def _clamp_alpha(self) -> None:
+        if self.log_alpha is not None:
+            with th.no_grad():
+                self.log_alpha.clamp_(min=math.log(self.min_alpha))
 
     @th.no_grad()
-    def _log_density(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+    def _log_density(self, obs: PyTorchObs) -> LogDensity:
         """
-        The data's k-NN log-density at each batch state, estimated inside the batch, and the
-        dimension m of its r^-m; updates the running scales.
+        The data's k-NN log-density at each batch state, estimated inside the batch with copies of a
+        state excluded from its neighbours, in two forms (see :class:`LogDensity`); updates the
+        running scales.
         """
         flat_obs = self.policy.flat_observations(obs)
         if self.knn_standardize:
             flat_obs = self.policy.observation_std.standardize(flat_obs)
-        distances = knn_distances(flat_obs, self.knn_k)
+        distances = knn_distances(flat_obs, self.knn_k, exclude_duplicates=True)
         mean_distances = distances.mean(dim=1)
         self.policy.distance_rms.update(mean_distances)
         if self.knn_dim == "intrinsic":
@@ -461,8 +698,16 @@ class SEMDICE(OffPolicyAlgorithm):
             dim = 1.0 / self.policy.inverse_intrinsic_dim.mean
         else:
             dim = self.fixed_density_dim
-        scale = self.policy.distance_rms.rms
-        return knn_log_density(mean_distances, dim, scale=scale, shift=self.knn_shift), dim
+        batch_size, observation_size = flat_obs.shape
+        fixed_units = kozachenko_leonenko_log_density(distances[:, -1], observation_size, self.knn_k, batch_size)
+        if self.knn_standardize:
+            # The distances are in units of the running std: map the density back to the observation's units.
+            fixed_units = fixed_units - th.log(self.policy.observation_std.std).sum()
+        return LogDensity(
+            log_density=knn_log_density(mean_distances, dim, scale=self.policy.distance_rms.rms, shift=self.knn_shift),
+            dim=dim,
+            fixed_units_log_density=fixed_units,
+        )
 
     def _gradient_penalties(self, obs: PyTorchObs) -> th.Tensor:
         penalty = th.zeros((), device=self.device)
@@ -471,20 +716,6 @@ class SEMDICE(OffPolicyAlgorithm):
                 features = state_function.extract_features(obs, state_function.features_extractor)
                 penalty = penalty + weight * _gradient_penalty(state_function, features, self.grad_penalty_threshold)
         return penalty
-
-    def _check_finite(self, values: np.ndarray) -> None:
-        """Raise at the first update whose losses are NaN or infinite, naming the term."""
-        losses = values[:, : len(_LOSS_TERMS)]
-        bad = ~np.isfinite(losses)
-        if not bad.any():
-            return
-        step, column = np.argwhere(bad)[0]
-        term = list(_LOSS_TERMS.values())[column]
-        raise FloatingPointError(
-            f"SEMDICE: the {term} is {losses[step, column]} at update {self._n_updates + step + 1} "
-            f"(env step {self.num_timesteps}). Try a lower learning_rate, a larger alpha, a larger knn_shift "
-            "or the nu/mu gradient penalties; check the observations for NaN or huge values."
-        )
 
     def learn(
         self: SelfSEMDICE,
@@ -495,6 +726,15 @@ class SEMDICE(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSEMDICE:
+        last_step = total_timesteps + (0 if reset_num_timesteps else self.num_timesteps)
+        if last_step <= self.learning_starts:
+            warnings.warn(
+                f"total_timesteps={total_timesteps} ends at env step {last_step}, before any update: updates start after "
+                f"learning_starts={self.learning_starts} steps, so the policy stays untrained. Raise total_timesteps "
+                "or lower learning_starts.",
+                UserWarning,
+                stacklevel=2,
+            )
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -503,6 +743,30 @@ class SEMDICE(OffPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfSEMDICE],
+        path: str | os.PathLike | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfSEMDICE:
+        """
+        SB3's ``load``, with a clear error naming the file when it is missing, truncated or corrupted,
+        lacks ``data`` or ``policy.pth``, or was saved by another algorithm (SAC, TD3, PPO, ...).
+        Arguments as in :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
+        """
+        name = repr(path) if isinstance(path, io.IOBase) else _check_model_file(path)
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except (pickle.UnpicklingError, EOFError) as error:
+            raise ValueError(
+                f"{name} holds a tensor file that cannot be read ({type(error).__name__}): it is corrupted. Save the model again."
+            ) from None
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "actor", "critic", "nu_net", "mu_net", "divergence", "fixed_density_dim"]
