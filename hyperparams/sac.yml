@@ -1,8 +1,8 @@
 # SAC on the URLB downstream tasks, in rl_zoo3's format: from scratch, or fine-tuned from SEMDICE with
 #   semdice-zoo train --algo sac --env urlb/walker-walk-v0 --pretrained logs/semdice/urlb-walker-pretrain-v0_1/urlb-walker-pretrain-v0.zip
 
-# URLB's fine-tuning protocol (DESIGN.md §3): 100 k steps, lr 1e-4, batch 1024, 4 000 random warm-up
-# steps, one update every 2 env steps, target tau 0.01.
+# URLB's fine-tuning protocol (Laskin et al., 2021), as the SEMDICE authors' code runs it: 100 k steps,
+# lr 1e-4, batch 1024, 4 000 random warm-up steps, one update every 2 env steps, target tau 0.01.
 # The actor is SEMDICE's (hyperparams/semdice.yml): net_arch [256, 256], ReLU, so the hand-off applies.
 urlb/walker-stand-v0: &urlb-finetune
   n_timesteps: !!float 1e5

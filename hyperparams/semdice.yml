@@ -2,9 +2,9 @@
 #   semdice-zoo train --algo semdice --env urlb/walker-pretrain-v0
 # SEMDICE never reads the reward: `--eval-freq` and `-optimize` measure the state entropy of the policy.
 
-# URLB, state-based: the settings of the paper's code (DESIGN.md §3): lr 1e-4, batch 1024,
-# hidden 256 (actor, twin Q, nu/mu), alpha 0.5, soft chi^2, gamma 0.99, one update every 2 env
-# steps, 5 000 random warm-up steps, 2 M pre-training steps, a fixed actor std of 0.2.
+# URLB, state-based: the settings of the paper's code (Lee, Sun & Abbeel, ICLR 2025): lr 1e-4,
+# batch 1024, hidden 256 (actor, twin Q, nu/mu), alpha 0.5, soft chi^2, gamma 0.99, one update every
+# 2 env steps, 5 000 random warm-up steps, 2 M pre-training steps, a fixed actor std of 0.2.
 urlb/walker-pretrain-v0: &urlb-pretrain
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'

@@ -1,5 +1,5 @@
 """
-State entropy of a policy, measured the same way for every method (DESIGN.md §5).
+State entropy of a policy, measured the same way for every method.
 
 Protocol of :func:`state_entropy`:
 
