@@ -10,7 +10,12 @@ not change, so it is measured once per seed and its curve is flat.
 
 Each finished run (domain, method, seed, configuration) is cached in ``--cache`` at once, so an
 interrupted benchmark resumes where it stopped and a re-run with the same flags only re-plots.
-Processes running different domains or methods may share one cache (each re-reads it before writing).
+Processes running different domains or methods may share one cache (each merges its runs in under a file lock).
+Every run is a task of ``sb3_semdice.grid``: serial by default, on a local Ray with ``--workers N``, on a Ray
+cluster with ``--ray-address``; a run that fails twice is reported and the script exits non-zero.
+
+jaco's episodes have 250 steps, walker's and quadruped's 1000: every evaluation uses ``--n-states`` states of
+complete episodes whatever their length, so the protocol is the same on every domain.
 
 Outputs:
 
@@ -30,6 +35,7 @@ Usage (CPU-scale defaults: 50k steps, nets [256, 256], batch 256, 3 seeds)::
 
     MUJOCO_GL=disable python scripts/benchmark_urlb.py
     python scripts/benchmark_urlb.py --steps 3000 --seeds 0 --domains walker   # smoke test
+    python scripts/benchmark_urlb.py --workers 2                                # two runs at a time, on a local Ray
 """
 
 from __future__ import annotations
@@ -59,8 +65,10 @@ from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.baselines import APT  # noqa: E402
 from sb3_semdice.envs import urlb_env_id  # noqa: E402
 from sb3_semdice.evaluation import state_entropy  # noqa: E402
+from sb3_semdice.grid import GridRun, failure_message, load_json, relative_to, run_grid, save_json  # noqa: E402
 
-DOMAINS = ("walker", "quadruped")
+DOMAINS = ("walker", "quadruped", "jaco")
+DEFAULT_DOMAINS = ["walker", "quadruped"]
 METHODS = ("semdice", "apt", "random")
 ROOT = Path(__file__).resolve().parents[1]
 # Evaluation rollouts use a seed apart from the training seed.
@@ -71,7 +79,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=50_000, help="env-step budget of each run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
+    parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=DEFAULT_DOMAINS)
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--eval-points", type=int, default=10, help="evaluations after step 0 (every budget/eval-points steps)")
     parser.add_argument("--n-states", type=int, default=10_000, help="states per entropy evaluation")
@@ -115,7 +123,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="folder for each trained model, <domain>_<method>_seed<seed>.zip; cached runs whose model it lacks run again",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--workers", type=int, default=1, help="runs at a time, on a local Ray (1: serially, no Ray)")
+    parser.add_argument("--ray-address", default=None, help="run on this Ray cluster instead (e.g. auto)")
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error(f"--workers must be at least 1, got {args.workers}.")
     if args.eval_points < 1 or args.steps % args.eval_points:
         parser.error(f"--steps ({args.steps}) must be a positive multiple of --eval-points ({args.eval_points}).")
     return args
@@ -267,21 +279,11 @@ def needs_run(args: argparse.Namespace, cache: dict[str, Any], key: str, domain:
     return wants_model and not model_path(args.save_models, domain, method, seed).exists()
 
 
-def load_cache(path: Path) -> dict[str, Any]:
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
-def save_json(path: Path, data: dict[str, Any]) -> None:
-    """Write through a temporary file, so an interruption never leaves a truncated file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f"{path.suffix}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
-
-
 def aggregate(runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]], args: argparse.Namespace) -> dict[str, Any]:
     """The output schema: {domain: {method: {steps, entropy[step][seed], final_entropy[seed], ...}}}."""
-    result: dict[str, Any] = {"config": {key: str(value) if isinstance(value, Path) else value for key, value in vars(args).items()}}
+    # Paths relative to the repository, so that the JSON does not record the folders of the machine that wrote it.
+    config = {key: relative_to(value, ROOT) if isinstance(value, Path) else value for key, value in vars(args).items()}
+    result: dict[str, Any] = {"config": config}
     for (domain, method), seeded in runs.items():
         curves = np.array([run["entropy"] for _, run in seeded])  # [seed, step]
         result.setdefault(domain, {})[method] = {
@@ -308,7 +310,7 @@ def plot(result: dict[str, Any], domains: list[str], path: Path) -> None:
             mean, std = values.mean(axis=1), values.std(axis=1)
             ax.plot(steps, mean, marker="o", markersize=3, label=f"{method} (n={values.shape[1]})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-        ax.set_title(f"{domain} (urlb/{domain}-pretrain-v0)")
+        ax.set_title(f"{domain} ({urlb_env_id(domain, 'pretrain')})")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("state entropy of the policy (nats, scaled units)")
         ax.grid(alpha=0.3)
@@ -334,8 +336,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     if args.threads is not None:
         th.set_num_threads(args.threads)
-    cache = load_cache(args.cache)
+    cache = load_json(args.cache)
     if args.save_models is not None:
+        # Absolute: Ray workers need not share this process's working directory.
+        args.save_models = args.save_models.resolve()
         args.save_models.mkdir(parents=True, exist_ok=True)
     plan = []
     for domain in args.domains:
@@ -345,14 +349,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 key = run_key(domain, method, seed, config)
                 plan.append((domain, method, seed, config, key, needs_run(args, cache, key, domain, method, seed)))
 
-    todo = [item for item in plan if item[-1]]
+    todo = [
+        GridRun(key, f"{domain}/{method}/seed{seed}", run_one, (domain, method, seed, args, config), args.steps)
+        for domain, method, seed, config, key, needed in plan
+        if needed
+    ]
     print(f"{len(plan)} runs, {len(plan) - len(todo)} cached in {args.cache}, {len(todo)} to run.")
     with tqdm(total=args.steps * len(todo), unit="step", disable=args.no_progress, file=sys.stdout) as progress:
-        for domain, method, seed, config, key, _ in todo:
-            result = run_one(domain, method, seed, args, config, progress)
-            # Re-read before writing: benchmarks of other domains or methods may share this cache.
-            cache = {**load_cache(args.cache), key: result}
-            save_json(args.cache, cache)
+        failed = run_grid(todo, args.cache, progress, workers=args.workers, ray_address=args.ray_address)
+    if failed:
+        raise SystemExit(failure_message(failed))
+    # Re-read: the grid merged its runs in, beside those of any other process sharing this cache.
+    cache = load_json(args.cache)
 
     runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = {}
     for domain, method, seed, _, key, _ in plan:

@@ -10,10 +10,12 @@ Finished runs are cached in ``<cache-dir>/<fingerprint>/`` (the pre-trained zips
 where the fingerprint hashes the settings that a run's result depends on: a re-run skips them, so an
 interrupted study resumes, and more seeds or tasks add to the same cache. ``--pretrained-dir`` fine-tunes
 the SEMDICE models that ``scripts/benchmark_urlb.py --save-models`` saved, instead of pre-training.
+Every run is a task of ``sb3_semdice.grid``: serial by default, on a local Ray with ``--workers N``, on a Ray
+cluster with ``--ray-address`` (whose nodes must share the cache folder: fine-tuning reads the pre-trained zips).
 
 Usage (CPU-sized defaults; URLB's budget is ``--pretrain-steps 2000000 --finetune-steps 100000``)::
 
-    OMP_NUM_THREADS=1 python scripts/finetune_study.py [--domains walker quadruped] [--seeds 0 1 2] [--tasks walk run]
+    OMP_NUM_THREADS=1 python scripts/finetune_study.py [--domains walker quadruped] [--seeds 0 1 2] [--tasks walk run] [--workers 2]
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ from tqdm import tqdm  # noqa: E402
 from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.envs import DOMAINS, TASKS, urlb_env_id  # noqa: E402
 from sb3_semdice.finetune import make_finetune_model  # noqa: E402
+from sb3_semdice.grid import GridRun, failure_message, load_json, relative_to, run_grid, save_json  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
 
 INITS = {"scratch": "SAC from scratch", "semdice": "SAC from SEMDICE"}
 # Evaluation episodes start from other initial states than the training ones.
@@ -72,37 +77,6 @@ class ProgressCallback(BaseCallback):
     def _on_step(self) -> bool:
         self.progress.update(self.training_env.num_envs)
         return True
-
-
-class RunCache:
-    """
-    Results of finished runs, saved to ``runs.json`` after each run so that an interrupted study resumes.
-
-    :param folder: the cache folder of one set of run settings
-    """
-
-    def __init__(self, folder: Path) -> None:
-        self.path = folder / "runs.json"
-        self.entries: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {}
-
-    def __contains__(self, key: str) -> bool:
-        return key in self.entries
-
-    def __getitem__(self, key: str) -> Any:
-        return self.entries[key]
-
-    def __setitem__(self, key: str, value: Any) -> None:
-        # Re-read first: a study of another domain may run beside this one on the same cache.
-        on_disk = json.loads(self.path.read_text()) if self.path.exists() else {}
-        self.entries = {**self.entries, **on_disk, key: value}
-        _write_json(self.path, self.entries)
-
-
-def _write_json(path: Path, data: Any) -> None:
-    # Written aside and renamed, so that an interruption never leaves half a file.
-    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
-    partial.write_text(json.dumps(data, indent=1))
-    os.replace(partial, path)
 
 
 def run_key(domain: str, task: str, init: str, seed: int) -> str:
@@ -137,11 +111,11 @@ def network_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {"net_arch": [args.net_width, args.net_width]}
 
 
-def pretrain(domain: str, seed: int, args: argparse.Namespace, path: Path, progress: tqdm) -> float:
+def pretrain(domain: str, seed: int, args: argparse.Namespace, path: Path, progress: tqdm) -> dict[str, float]:
     """
     Pre-train SEMDICE reward-free on the domain and save it.
 
-    :return: the wall-clock seconds it took
+    :return: the wall-clock ``seconds`` it took
     """
     start = time.perf_counter()
     env = make_vec_env(urlb_env_id(domain, "pretrain"), seed=seed)
@@ -153,7 +127,7 @@ def pretrain(domain: str, seed: int, args: argparse.Namespace, path: Path, progr
     model.save(partial)
     os.replace(partial, path)
     env.close()
-    return time.perf_counter() - start
+    return {"seconds": time.perf_counter() - start}
 
 
 def adopt_pretrained(args: argparse.Namespace, folder: Path) -> None:
@@ -211,6 +185,8 @@ def finetune(
     env.close()
     eval_env.close()
     returns = [float(initial_return), *(float(np.mean(episodes)) for episodes in evaluations.evaluations_results)]
+    seconds = time.perf_counter() - start
+    progress.write(f"{domain} {task}, {INITS[init]}, seed {seed}: final return {returns[-1]:.1f} ({seconds:.0f} s)")
     return {
         "domain": domain,
         "task": task,
@@ -219,7 +195,7 @@ def finetune(
         "timesteps": [0, *evaluations.evaluations_timesteps],
         "returns": returns,
         "final_return": returns[-1],
-        "seconds": time.perf_counter() - start,
+        "seconds": seconds,
     }
 
 
@@ -235,9 +211,15 @@ def study_tasks(args: argparse.Namespace) -> list[tuple[str, str]]:
     return pairs
 
 
-def run_study(args: argparse.Namespace, pairs: list[tuple[str, str]], folder: Path) -> RunCache:
-    """Do every run the cache does not hold yet, under one progress bar counting env steps."""
-    cache = RunCache(folder)
+def run_study(args: argparse.Namespace, pairs: list[tuple[str, str]], folder: Path) -> dict[str, Any]:
+    """
+    Do every run the cache does not hold yet, under one progress bar counting env steps: first the
+    pre-training and the from-scratch runs, then the fine-tuning runs whose pre-trained model exists.
+
+    :return: the cache's runs
+    """
+    cache_path = folder / "runs.json"
+    cache = load_json(cache_path)
     pending = [
         (domain, task, init, seed)
         for domain, task in pairs
@@ -248,21 +230,41 @@ def run_study(args: argparse.Namespace, pairs: list[tuple[str, str]], folder: Pa
     to_pretrain = sorted(
         {(d, s) for d, _, init, s in pending if init == "semdice" and not pretrained_path(folder, d, s).exists()}
     )
-    total = len(to_pretrain) * args.pretrain_steps + len(pending) * args.finetune_steps
+    pretraining = {
+        (domain, seed): GridRun(
+            pretrain_key(domain, seed),
+            f"pre-training SEMDICE on {domain}, seed {seed}",
+            pretrain,
+            (domain, seed, args, pretrained_path(folder, domain, seed)),
+            args.pretrain_steps,
+        )
+        for domain, seed in to_pretrain
+    }
+    finetuning = {
+        (domain, task, init, seed): GridRun(
+            run_key(domain, task, init, seed),
+            f"{INITS[init]} on {domain} {task}, seed {seed}",
+            finetune,
+            (domain, task, init, seed, args, folder),
+            args.finetune_steps,
+        )
+        for domain, task, init, seed in pending
+    }
+    scratch = [run for (_, _, init, _), run in finetuning.items() if init == "scratch"]
+    total = len(pretraining) * args.pretrain_steps + len(pending) * args.finetune_steps
+    backend = {"workers": args.workers, "ray_address": args.ray_address}
     with tqdm(total=total, desc="finetune study", unit="step", unit_scale=True) as progress:
-        for domain, seed in to_pretrain:
-            progress.set_postfix_str(f"pre-training SEMDICE on {domain}, seed {seed}")
-            seconds = pretrain(domain, seed, args, pretrained_path(folder, domain, seed), progress)
-            cache[pretrain_key(domain, seed)] = {"seconds": seconds}
-        for domain, task, init, seed in pending:
-            progress.set_postfix_str(f"{INITS[init]} on {domain} {task}, seed {seed}")
-            result = finetune(domain, task, init, seed, args, folder, progress)
-            cache[run_key(domain, task, init, seed)] = result
-            progress.write(
-                f"{domain} {task}, {INITS[init]}, seed {seed}: final return {result['final_return']:.1f} "
-                f"({result['seconds']:.0f} s)"
-            )
-    return cache
+        failed = run_grid([*pretraining.values(), *scratch], cache_path, progress, **backend)
+        failed_keys = {run.key for run in failed}
+        not_pretrained = {pair for pair, run in pretraining.items() if run.key in failed_keys}
+        from_semdice = [((d, s), run) for (d, _, init, s), run in finetuning.items() if init == "semdice"]
+        # A fine-tuning run whose pre-training failed fails with it.
+        failed += [run for pair, run in from_semdice if pair in not_pretrained]
+        ready = [run for pair, run in from_semdice if pair not in not_pretrained]
+        failed += run_grid(ready, cache_path, progress, **backend)
+    if failed:
+        raise SystemExit(failure_message(failed))
+    return load_json(cache_path)
 
 
 def group_runs(runs: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
@@ -390,9 +392,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/finetune_study.json"))
     parser.add_argument("--figure", type=Path, default=Path("benchmarks/finetune_study.png"))
     parser.add_argument("--cache-dir", type=Path, default=Path("logs/finetune_study"), help="models and finished runs")
+    parser.add_argument("--workers", type=int, default=1, help="runs at a time, on a local Ray (1: serially, no Ray)")
+    parser.add_argument("--ray-address", default=None, help="run on this Ray cluster instead (e.g. auto)")
     args = parser.parse_args(argv)
     if not 0 < args.eval_points <= args.finetune_steps:
         parser.error("--eval-points must be between 1 and --finetune-steps")
+    if args.workers < 1:
+        parser.error(f"--workers must be at least 1, got {args.workers}.")
     return args
 
 
@@ -409,14 +415,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     pairs = study_tasks(args)
     settings = {name: getattr(args, name) for name in RUN_SETTINGS}
     if args.pretrained_dir is not None:
+        # Absolute in the fingerprint (as the caches made so far have it), relative to the repository in the JSON.
         settings["pretrained_dir"] = str(args.pretrained_dir.resolve())
-    folder = args.cache_dir / hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    fingerprint = hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    # Absolute: Ray workers need not share this process's working directory.
+    folder = args.cache_dir.resolve() / fingerprint
     folder.mkdir(parents=True, exist_ok=True)
-    _write_json(folder / "settings.json", settings)
+    save_json(folder / "settings.json", settings)
     if args.pretrained_dir is not None:
         adopt_pretrained(args, folder)
 
     cache = run_study(args, pairs, folder)
+    if args.pretrained_dir is not None:
+        settings["pretrained_dir"] = relative_to(args.pretrained_dir, ROOT)
     runs = [cache[run_key(d, t, init, seed)] for d, t in pairs for seed in args.seeds for init in INITS]
     pretrain_keys = [pretrain_key(domain, seed) for domain in args.domains for seed in args.seeds]
     pretrain_seconds = {key: cache[key]["seconds"] for key in pretrain_keys if key in cache}
@@ -432,7 +443,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "runs": runs,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    _write_json(args.out, results)
+    save_json(args.out, results)
     plot(runs, pairs, args)
     print(markdown_table(summary))
     print(f"\nFinal evaluation return, mean ± std over {len(args.seeds)} seeds; wrote {args.out} and {args.figure}")

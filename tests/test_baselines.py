@@ -210,7 +210,7 @@ def test_benchmark_processes_can_share_one_cache(tmp_path):
     real_run_one = benchmark.run_one
 
     def run_one_while_another_process_writes(*args, **kwargs):
-        benchmark.save_json(cache, {**benchmark.load_cache(cache), "quadruped/apt/seed0/other": {"entropy": [1.0]}})
+        benchmark.save_json(cache, {**benchmark.load_json(cache), "quadruped/apt/seed0/other": {"entropy": [1.0]}})
         return real_run_one(*args, **kwargs)
 
     benchmark.run_one = run_one_while_another_process_writes

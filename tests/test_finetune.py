@@ -351,16 +351,6 @@ def test_study_verdict_counts_tasks_won_and_lost_beyond_the_seed_spread():
     )
 
 
-def test_study_cache_keeps_the_runs_of_a_study_beside_it(tmp_path):
-    study = _load_study()
-    walker, quadruped = study.RunCache(tmp_path), study.RunCache(tmp_path)
-    walker["walker/stand/scratch/seed0"] = {"final_return": 1.0}
-    quadruped["quadruped/walk/scratch/seed0"] = {"final_return": 2.0}
-    walker["walker/stand/semdice/seed0"] = {"final_return": 3.0}
-    both = study.RunCache(tmp_path)
-    assert {"walker/stand/scratch/seed0", "quadruped/walk/scratch/seed0", "walker/stand/semdice/seed0"} <= set(both.entries)
-
-
 def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_path):
     semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.2), seed=0, **FAST).learn(150)
     semdice.save(tmp_path / "fixed_std.zip")

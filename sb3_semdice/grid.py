@@ -1,0 +1,218 @@
+"""
+Grids of independent runs (the benchmark and study scripts' (domain, task, method, seed) runs), serially
+or as Ray tasks, with every finished run merged at once into a JSON cache that several processes may share.
+
+* **Serial** (the default, and without Ray installed): the runs go one after another in this process.
+* **Ray** (``pip install "sb3-semdice[distributed]"``): each run is a Ray task of one CPU, on a local
+  Ray of ``workers`` CPUs started for the grid, on the cluster at ``ray_address``, or on the Ray that
+  the caller already initialised. Workers return their results; only this process writes the cache.
+
+Either way a run that raises is retried once and, if it fails again, reported while the rest of the grid
+goes on; an interrupted grid loses only its unfinished runs. One progress bar counts the grid's steps.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from filelock import FileLock
+from tqdm import tqdm
+
+# A failed run goes once more before it is reported: a crash on one node should not cost a grid its run.
+ATTEMPTS = 2
+
+
+@dataclass(frozen=True)
+class GridRun:
+    """
+    One run of a grid.
+
+    :param key: its key in the cache
+    :param name: what the progress bar and the failure report call it
+    :param function: called as ``function(*args, progress)``, returns the run's (JSON-able) result. On Ray it
+        must be picklable (a module-level function) and ``progress`` is a disabled bar.
+    :param args: the positional arguments of ``function``; the progress bar comes after them
+    :param steps: the progress it counts for (e.g. its env steps)
+    """
+
+    key: str
+    name: str
+    function: Callable[..., Any]
+    args: tuple[Any, ...]
+    steps: int = 1
+
+
+def load_json(path: Path) -> dict[str, Any]:
+    """:return: the JSON object in ``path``, or ``{}`` where there is no such file"""
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def save_json(path: Path, data: Any) -> None:
+    """Write through a temporary file and ``os.replace``, so that an interruption never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    partial.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(partial, path)
+
+
+def merge_json(path: Path, entries: dict[str, Any]) -> dict[str, Any]:
+    """
+    Add ``entries`` to the JSON object in ``path`` (other processes may write it too: this holds its lock
+    while it reads and writes, so none of their entries is lost).
+
+    :return: the merged object, as written
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(path.with_name(f"{path.name}.lock")):
+        merged = {**load_json(path), **entries}
+        save_json(path, merged)
+    return merged
+
+
+def relative_to(path: Path | str, root: Path) -> str:
+    """:return: ``path`` relative to ``root`` when it lies inside it (so that a JSON does not record the machine's
+    folders), else absolute"""
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(root.resolve())) if resolved.is_relative_to(root.resolve()) else str(resolved)
+
+
+def ray_available() -> bool:
+    """:return: whether Ray is installed (the ``distributed`` extra)"""
+    return importlib.util.find_spec("ray") is not None
+
+
+def _call(function: Callable[..., Any], args: tuple[Any, ...]) -> Any:
+    """Run one grid run in a Ray worker, which has no progress bar of its own to advance."""
+    with tqdm(disable=True) as progress:
+        return function(*args, progress)
+
+
+@contextmanager
+def _ray_session(workers: int, ray_address: str | None) -> Iterator[Any]:
+    """Join the cluster at ``ray_address``, or start a local Ray of ``workers`` CPUs; reuse a Ray already up."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        if ray_address is not None:
+            ray.init(address=ray_address)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False)
+    try:
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def check_backend(workers: int, ray_address: str | None) -> bool:
+    """
+    :param workers: CPUs of the local Ray (1: run serially, unless ``ray_address`` is given)
+    :param ray_address: address of a Ray cluster to join, or ``None``
+    :return: whether the grid runs on Ray
+    """
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}.")
+    distributed = workers > 1 or ray_address is not None
+    if distributed and not ray_available():
+        raise ValueError(
+            "workers > 1 and ray_address need Ray: pip install 'sb3-semdice[distributed]' (or use one worker)."
+        )
+    return distributed
+
+
+def run_grid(
+    runs: Sequence[GridRun],
+    cache: Path,
+    progress: tqdm,
+    workers: int = 1,
+    ray_address: str | None = None,
+) -> list[GridRun]:
+    """
+    Do every run, merging each result into ``cache`` under its key as soon as it finishes.
+
+    :param runs: the runs to do (those the cache lacks), in any order: they may run at the same time
+    :param cache: the JSON cache of finished runs, shared with other processes
+    :param progress: the grid's progress bar; each finished run advances it to account for exactly its ``steps``
+    :param workers: CPUs of a local Ray started for the grid; 1 runs serially
+    :param ray_address: a Ray cluster to run on instead (e.g. ``"auto"`` or ``"ray://HEAD:10001"``)
+    :return: the runs that failed every attempt (each failure's traceback is written above the bar)
+    """
+    if check_backend(workers, ray_address):
+        with _ray_session(workers, ray_address) as ray:
+            return _run_on_ray(ray, runs, cache, progress)
+    return _run_serially(runs, cache, progress)
+
+
+def _report(progress: tqdm, run: GridRun, attempt: int, error: str) -> None:
+    again = "retrying" if attempt < ATTEMPTS else "giving up"
+    progress.write(f"{run.name} failed (attempt {attempt} of {ATTEMPTS}, {again}):\n{error}")
+
+
+def _run_serially(runs: Sequence[GridRun], cache: Path, progress: tqdm) -> list[GridRun]:
+    failed = []
+    for run in runs:
+        start = progress.n
+        for attempt in range(1, ATTEMPTS + 1):
+            progress.set_postfix_str(run.name)
+            try:
+                result = run.function(*run.args, progress)
+            except Exception:  # any error of one run; the grid goes on
+                _report(progress, run, attempt, traceback.format_exc())
+                # A failed attempt's partial progress does not count.
+                progress.n = start
+                progress.refresh()
+            else:
+                merge_json(cache, {run.key: result})
+                break
+        else:
+            failed.append(run)
+        progress.n = start + run.steps
+        progress.refresh()
+    return failed
+
+
+def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) -> list[GridRun]:
+    # Retried here, not by Ray, so that both backends retry the same way.
+    task = ray.remote(num_cpus=1, max_retries=0)(_call)
+    attempts = dict.fromkeys(range(len(runs)), 0)
+    in_flight: dict[Any, int] = {}
+
+    def submit(index: int) -> None:
+        attempts[index] += 1
+        in_flight[task.remote(runs[index].function, runs[index].args)] = index
+
+    for index in range(len(runs)):
+        submit(index)
+    failed = []
+    while in_flight:
+        (done,), _ = ray.wait(list(in_flight), num_returns=1)
+        index = in_flight.pop(done)
+        run = runs[index]
+        try:
+            result = ray.get(done)
+        except Exception as error:  # the run raised (a RayTaskError) or its worker died
+            _report(progress, run, attempts[index], str(error))
+            if attempts[index] < ATTEMPTS:
+                submit(index)
+                continue
+            failed.append(run)
+        else:
+            merge_json(cache, {run.key: result})
+            progress.set_postfix_str(run.name)
+        progress.update(run.steps)
+    return failed
+
+
+def failure_message(failed: Sequence[GridRun]) -> str:
+    """:return: the error a script exits with when runs of its grid failed"""
+    names = ", ".join(run.name for run in failed)
+    return f"error: {len(failed)} run(s) failed {ATTEMPTS} times: {names}. The others are cached; run again to retry these."

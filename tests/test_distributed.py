@@ -1,0 +1,303 @@
+"""Scaling out: two tuning workers on one real PostgreSQL study, and the benchmark grids on a local Ray."""
+
+import importlib.util
+import io
+import json
+import multiprocessing
+import os
+import pwd
+import re
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import optuna
+import pytest
+from tqdm import tqdm
+
+from sb3_semdice.grid import GridRun, load_json, merge_json, relative_to, run_grid
+
+ROOT = Path(__file__).resolve().parents[1]
+# PostgreSQL refuses to run as root (CI's user): the test server then runs as this one.
+UNPRIVILEGED_USER = "nobody"
+
+
+def _load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _wait_for(url: str, server: subprocess.Popen, timeout: float = 30.0) -> None:
+    import psycopg
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            psycopg.connect(url).close()
+            return
+        except psycopg.OperationalError:
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+@contextmanager
+def _machine_postgres() -> Iterator[str]:
+    """The machine's ``initdb``/``postgres``, in a temporary folder (outside pytest's, which only root may enter)."""
+    folder = Path(tempfile.mkdtemp(prefix="semdice-pg-"))
+    as_user: list[str] = []
+    if os.geteuid() == 0:
+        user = pwd.getpwnam(UNPRIVILEGED_USER)
+        os.chown(folder, user.pw_uid, user.pw_gid)
+        # setpriv execs (no child process), so terminating the Popen stops the server itself.
+        as_user = ["setpriv", f"--reuid={user.pw_uid}", f"--regid={user.pw_gid}", "--clear-groups"]
+    port = _free_port()
+    data = folder / "data"
+    server = None
+    try:
+        subprocess.run(
+            [*as_user, "initdb", "-D", str(data), "-U", "semdice", "--auth=trust", "--no-sync", "-E", "UTF8"],
+            check=True, capture_output=True, cwd=folder,
+        )  # fmt: skip
+        server = subprocess.Popen(
+            [*as_user, "postgres", "-D", str(data), "-p", str(port), "-k", str(folder),
+             "-c", "listen_addresses=127.0.0.1", "-c", "fsync=off"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=folder,
+        )  # fmt: skip
+        _wait_for(f"postgresql://semdice@127.0.0.1:{port}/postgres", server)
+        subprocess.run([*as_user, "createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "semdice", "study"], check=True)
+        yield f"postgresql+psycopg://semdice@127.0.0.1:{port}/study"
+    finally:
+        if server is not None:
+            # PostgreSQL's fast shutdown: SIGTERM would wait for every client to disconnect.
+            server.send_signal(signal.SIGINT)
+            server.wait(timeout=30)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@contextmanager
+def _pip_postgres() -> Iterator[str]:
+    """``pgserver``'s bundled PostgreSQL (the test extra), for machines without the binaries."""
+    pgserver = pytest.importorskip("pgserver", reason="neither PostgreSQL's binaries nor pgserver are installed")
+    folder = Path(tempfile.mkdtemp(prefix="semdice-pg-"))
+    server = pgserver.get_server(folder / "data", cleanup_mode="stop")
+    try:
+        server.psql("CREATE DATABASE study;")
+        yield server.get_uri("study").replace("postgresql://", "postgresql+psycopg://", 1)
+    finally:
+        server.cleanup()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """The SQLAlchemy URL of a database on a PostgreSQL server started for the test."""
+    pytest.importorskip("psycopg", reason="the PostgreSQL driver (psycopg[binary], a test extra) is missing")
+    binaries = all(shutil.which(name) for name in ("initdb", "postgres", "createdb"))
+    with _machine_postgres() if binaries else _pip_postgres() as url:
+        yield url
+
+
+def readme_postgres_commands(url: str) -> tuple[list[str], list[str]]:
+    """:return: the README's two commands of tuning on a shared PostgreSQL (create the study, run a worker),
+    on the database at ``url``"""
+    lines = [line for line in (ROOT / "README.md").read_text().splitlines() if "--storage postgresql" in line]
+    commands = [shlex.split(line) for line in lines]
+    assert [command[:2] for command in commands] == [["optuna", "create-study"], ["semdice-zoo", "train"]], lines
+    for command in commands:
+        command[command.index("--storage") + 1] = url
+    return commands[0], commands[1]
+
+
+def test_two_workers_share_one_postgresql_study(postgres_url, tmp_path):
+    create, command = readme_postgres_commands(postgres_url)
+    optuna_cli = Path(sys.executable).with_name("optuna")
+    subprocess.run([str(optuna_cli), *create[1:]], check=True, capture_output=True, timeout=60)
+    study_name = command[command.index("--study-name") + 1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "disable"}
+    workers = [
+        subprocess.Popen(
+            [sys.executable, "-m", "sb3_semdice.zoo", *command[1:], "--seed", str(seed), "-f", f"worker{seed}"],
+            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        for seed in (1, 2)
+    ]
+    outputs = [worker.communicate(timeout=240)[0] for worker in workers]
+    for worker, output in zip(workers, outputs, strict=True):
+        assert worker.returncode == 0, output[-3000:]
+
+    n_trials = int(command[command.index("--n-trials") + 1])
+    study = optuna.load_study(study_name=study_name, storage=postgres_url)
+    assert sorted(trial.number for trial in study.trials) == list(range(2 * n_trials))
+    assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials)
+    assert all(trial.user_attrs["objective"] == "state_entropy" for trial in study.trials)
+    # Each worker finished its own trials, and no trial was run by both.
+    finished = [{int(number) for number in re.findall(r"Trial (\d+) finished", output)} for output in outputs]
+    assert [len(numbers) for numbers in finished] == [n_trials, n_trials]
+    assert not finished[0] & finished[1]
+    assert finished[0] | finished[1] == {trial.number for trial in study.trials}
+
+
+def _merge_many(path: Path, worker: int) -> None:
+    for i in range(20):
+        merge_json(path, {f"{worker}/{i}": i})
+
+
+def test_processes_merging_into_one_cache_lose_nothing(tmp_path):
+    cache = tmp_path / "runs.json"
+    merge_json(cache, {"old": "kept"})
+    processes = [multiprocessing.get_context("fork").Process(target=_merge_many, args=(cache, w)) for w in range(3)]
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join(timeout=60)
+        assert process.exitcode == 0
+    entries = load_json(cache)
+    assert len(entries) == 61 and entries["old"] == "kept" and entries["2/19"] == 19
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def test_relative_to_the_repository():
+    assert relative_to(ROOT / "benchmarks" / "x.json", ROOT) == "benchmarks/x.json"
+    assert relative_to("/elsewhere/x.json", ROOT) == "/elsewhere/x.json"
+
+
+def _square(value: int, progress: tqdm) -> dict[str, int]:
+    progress.update(1)
+    return {"square": value * value, "pid": os.getpid()}
+
+
+def _fail_on_first_attempt(marker: Path, progress: tqdm) -> dict[str, str]:
+    if not marker.exists():
+        marker.touch()
+        raise RuntimeError("first attempt")
+    return {"attempt": "second"}
+
+
+def _always_fail(progress: tqdm) -> dict[str, str]:
+    raise RuntimeError("this run always fails")
+
+
+@pytest.fixture(scope="module")
+def local_ray() -> Iterator[None]:
+    """A local Ray of 2 CPUs that the grids join, shared by this module's tests."""
+    ray = pytest.importorskip("ray", reason="Ray (the distributed extra) is not installed")
+    # The tasks of this module are functions of the test module, which Ray's workers cannot import.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_grid_retries_once_then_reports(workers, tmp_path, request):
+    if workers > 1:
+        request.getfixturevalue("local_ray")
+    cache = tmp_path / "runs.json"
+    runs = [
+        GridRun("square/3", "square 3", _square, (3,)),
+        GridRun("flaky", "flaky", _fail_on_first_attempt, (tmp_path / "attempted",)),
+        GridRun("broken", "broken", _always_fail, ()),
+    ]
+    with tqdm(total=3, file=io.StringIO()) as progress:
+        failed = run_grid(runs, cache, progress, workers=workers)
+        assert progress.n == 3
+    assert [run.key for run in failed] == ["broken"]
+    entries = load_json(cache)
+    assert set(entries) == {"square/3", "flaky"}
+    assert entries["square/3"]["square"] == 9 and entries["flaky"] == {"attempt": "second"}
+    assert (entries["square/3"]["pid"] == os.getpid()) == (workers == 1)
+
+
+def test_grid_refuses_bad_workers(tmp_path):
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        run_grid([], tmp_path / "runs.json", tqdm(disable=True), workers=0)
+
+
+def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
+    benchmark = _load_script("benchmark_urlb")
+    run_one = benchmark.run_one
+
+    def run_one_recording_its_process(*args, **kwargs):
+        return {**run_one(*args, **kwargs), "pid": os.getpid()}
+
+    monkeypatch.setattr(benchmark, "run_one", run_one_recording_its_process)
+    output, cache = tmp_path / "out.json", tmp_path / "runs.json"
+    argv = [
+        "--steps", "200", "--eval-points", "1", "--seeds", "0", "1", "--domains", "walker", "--methods", "apt",
+        "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
+        "--semdice-knn-k", "3", "--apt-knn-k", "3", "--output", str(output), "--plot", str(tmp_path / "out.png"),
+        "--cache", str(cache), "--no-progress", "--workers", "2",
+    ]  # fmt: skip
+    benchmark.main(argv)
+
+    runs = load_json(cache)
+    args = benchmark.parse_args(argv)
+    config = {**benchmark.shared_config(args), "model": benchmark.method_config(args, "apt")}
+    expected = {benchmark.run_key("walker", "apt", seed, config) for seed in (0, 1)}
+    # The keys a serial run makes, so that serial and Ray grids share caches.
+    assert set(runs) == expected
+    assert all(run["pid"] != os.getpid() for run in runs.values())
+    result = json.loads(output.read_text())
+    data = result["walker"]["apt"]
+    assert set(result["walker"]) == {"apt"} and data["seeds"] == [0, 1] and data["steps"] == [0, 200]
+    by_seed = [runs[benchmark.run_key("walker", "apt", seed, config)]["entropy"] for seed in (0, 1)]
+    assert data["entropy"] == [list(values) for values in zip(*by_seed)]
+    assert by_seed[0][-1] != by_seed[1][-1]  # two seeds, two runs
+    assert result["config"]["workers"] == 2
+
+
+def test_failed_benchmark_runs_are_named_and_the_rest_cached(tmp_path, monkeypatch):
+    benchmark = _load_script("benchmark_urlb")
+    real_run_one = benchmark.run_one
+
+    def apt_crashes(domain, method, *args, **kwargs):
+        if method == "apt":
+            raise RuntimeError("APT crashed")
+        return real_run_one(domain, method, *args, **kwargs)
+
+    monkeypatch.setattr(benchmark, "run_one", apt_crashes)
+    cache = tmp_path / "runs.json"
+    argv = [
+        "--steps", "100", "--eval-points", "1", "--seeds", "0", "1", "--domains", "walker", "--methods", "random", "apt",
+        "--n-states", "50", "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"),
+        "--cache", str(cache), "--no-progress",
+    ]  # fmt: skip
+    with pytest.raises(SystemExit, match=r"2 run\(s\) failed 2 times: walker/apt/seed0, walker/apt/seed1"):
+        benchmark.main(argv)
+    assert sorted(key.rsplit("/", 1)[0] for key in load_json(cache)) == ["walker/random/seed0", "walker/random/seed1"]
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_finetune_study_grid_on_ray(local_ray, tmp_path):
+    study = _load_script("finetune_study")
+    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
+    argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
+    argv += ["--eval-points", "1", "--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
+    argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache"), "--workers", "2"]
+
+    results = study.main(argv)
+
+    (folder,) = (tmp_path / "cache").iterdir()
+    # Pre-training ran first, on a worker; fine-tuning from it found its model.
+    assert set(load_json(folder / "runs.json")) == {"walker/pretrain/seed0", "walker/stand/scratch/seed0", "walker/stand/semdice/seed0"}
+    assert study.pretrained_path(folder, "walker", 0).exists()
+    assert json.loads((tmp_path / "study.json").read_text()) == json.loads(json.dumps(results))
+    assert {run["init"] for run in results["runs"]} == {"scratch", "semdice"}
+    assert all(run["timesteps"] == [0, 200] for run in results["runs"])
