@@ -1,5 +1,7 @@
 # SAC on the URLB downstream tasks, in rl_zoo3's format: from scratch, or fine-tuned from SEMDICE with
 #   semdice-zoo train --algo sac --env urlb/walker-walk-v0 --pretrained logs/semdice/urlb-walker-pretrain-v0_1/urlb-walker-pretrain-v0.zip
+# or python -m sb3_semdice.finetune --algo sac ..., which reads this file too (not policy / policy_kwargs: the
+# architecture is the pre-trained model's). Both warm-start the model by default; --no-warm-start for the plain hand-off.
 
 # URLB's fine-tuning protocol (Laskin et al., 2021), as the SEMDICE authors' code runs it: 100 k steps,
 # lr 1e-4, batch 1024, 4 000 random warm-up steps, one update every 2 env steps, target tau 0.01.

@@ -5,19 +5,31 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+import yaml
 from gymnasium.wrappers import RescaleAction
 from stable_baselines3 import DDPG, PPO, SAC, TD3
+from stable_baselines3.common.noise import NormalActionNoise
 from torch import nn
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.common.torch_layers import FlattenDictExtractor
-from sb3_semdice.finetune import init_from_semdice, load_semdice, main, make_finetune_model
+from sb3_semdice.finetune import (
+    WarmStart,
+    WarmStartDDPG,
+    WarmStartSAC,
+    WarmStartTD3,
+    init_from_semdice,
+    load_semdice,
+    main,
+    make_finetune_model,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_ARCH = [32, 32]
@@ -183,12 +195,14 @@ def test_only_sac_and_td3_are_handed_off(semdice):
         init_from_semdice(PPO("MlpPolicy", "Pendulum-v1"), semdice)
     with pytest.raises(ValueError, match="Unknown algorithm 'ppo'"):
         make_finetune_model("ppo", "Pendulum-v1", semdice)
-    assert type(make_finetune_model(DDPG, "Pendulum-v1", semdice)) is DDPG
+    assert type(make_finetune_model(DDPG, "Pendulum-v1", semdice, warm_start=False)) is DDPG
+    assert type(make_finetune_model(DDPG, "Pendulum-v1", semdice)) is WarmStartDDPG
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3"])
 def test_training_continues_after_hand_off(semdice, semdice_zip, algo):
-    model = make_finetune_model(algo, "Pendulum-v1", semdice_zip, copy_critic=True, seed=0, **FAST)
+    # The plain hand-off: the warm start's critic warm-up would hold the actor still for longer than this run.
+    model = make_finetune_model(algo, "Pendulum-v1", semdice_zip, copy_critic=True, seed=0, warm_start=False, **FAST)
     assert model.actor.net_arch == SMALL_ARCH
     _assert_optimizer_holds(model.actor.optimizer, model.actor)
     copied = [parameter.detach().clone() for parameter in model.actor.parameters()]
@@ -220,7 +234,7 @@ def test_missing_or_foreign_zip(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"No pre-trained SEMDICE model at \S*missing or \S*missing\.zip: pass"):
         load_semdice(tmp_path / "missing")
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=small()).save(tmp_path / "sac.zip")
-    with pytest.raises(ValueError, match="could not be loaded as a SEMDICE model"):
+    with pytest.raises(ValueError, match="holds a model saved by SAC, not SEMDICE"):
         load_semdice(tmp_path / "sac.zip")
     with pytest.raises(SystemExit, match="error: No pre-trained SEMDICE model"):
         main(["--pretrained", str(tmp_path / "missing.zip"), "--env", "Pendulum-v1"])
@@ -354,9 +368,221 @@ def test_study_verdict_counts_tasks_won_and_lost_beyond_the_seed_spread():
 def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_path):
     semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.2), seed=0, **FAST).learn(150)
     semdice.save(tmp_path / "fixed_std.zip")
-    model = make_finetune_model("sac", "Pendulum-v1", tmp_path / "fixed_std.zip", seed=0, **FAST)
+    model = make_finetune_model("sac", "Pendulum-v1", tmp_path / "fixed_std.zip", seed=0, warm_start=False, **FAST)
     observations = _sample(semdice.observation_space)
     _assert_same_sac_actor(model, semdice, observations)
     assert model.actor.log_std.weight.requires_grad
     model.learn(120)
     assert not th.allclose(model.actor.log_std.bias, th.full_like(model.actor.log_std.bias, np.log(0.2)))
+
+
+# The warm start (issue 12). Critic warm-up, anchor and matching off unless a test is about them.
+BARE = dict(critic_warmup_steps=0, anchor=None, match_exploration=False)
+
+
+def _warm_model(semdice, algo, warm_start: WarmStart, **kwargs):
+    return make_finetune_model(algo, "Pendulum-v1", semdice, seed=0, warm_start=warm_start, **{**FAST, **kwargs})
+
+
+def _forbid_uniform_sampling(model, monkeypatch):
+    def uniform(*args, **kwargs):
+        raise AssertionError("a warm-up action came from the action space's sampler")
+
+    monkeypatch.setattr(model.action_space, "sample", uniform)
+
+
+def _buffer(model):
+    size = model.replay_buffer.size()
+    return model.replay_buffer.observations[:size, 0], model.replay_buffer.actions[:size, 0]
+
+
+def test_warm_up_actions_come_from_the_pretrained_td3_mean_plus_noise(semdice, monkeypatch):
+    model = _warm_model(semdice, "td3", WarmStart(**BARE))
+    _forbid_uniform_sampling(model, monkeypatch)
+    model.learn(FAST["learning_starts"])
+    observations, actions = _buffer(model)
+    np.testing.assert_allclose(actions, _deterministic_actions(semdice, observations) / 2.0, atol=1e-6, rtol=0)
+
+    noise = NormalActionNoise(np.zeros(1), np.full(1, 0.1))
+    noisy = _warm_model(semdice, "td3", WarmStart(**BARE), action_noise=noise)
+    noisy.learn(FAST["learning_starts"])
+    observations, actions = _buffer(noisy)
+    offsets = actions - _deterministic_actions(semdice, observations) / 2.0
+    assert 0.05 < offsets.std() < 0.2
+
+
+def test_warm_up_actions_are_sampled_from_the_pretrained_sac_actor(monkeypatch):
+    # A fixed std of 0.01: the pre-trained policy's samples lie close to its mean, uniform ones would not.
+    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.01), seed=0, **FAST)
+    model = _warm_model(semdice, "sac", WarmStart(**BARE))
+    _forbid_uniform_sampling(model, monkeypatch)
+    model.learn(FAST["learning_starts"])
+    observations, actions = _buffer(model)
+    offsets = actions - _deterministic_actions(semdice, observations) / 2.0
+    assert np.abs(offsets).max() < 0.05 and offsets.std() > 0
+
+    plain = make_finetune_model("sac", "Pendulum-v1", semdice, seed=0, warm_start=False, **FAST)
+    _forbid_uniform_sampling(plain, monkeypatch)
+    with pytest.raises(AssertionError, match="action space's sampler"):
+        plain.learn(10)
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_actor_is_bit_identical_through_the_critic_only_phase(semdice, algo):
+    critic_steps = 30
+    warm_start = WarmStart(critic_warmup_steps=critic_steps, anchor=None)
+    model = _warm_model(semdice, algo, warm_start)
+    actor = {key: value.clone() for key, value in model.actor.state_dict().items()}
+    critic = {key: value.clone() for key, value in model.critic.state_dict().items()}
+
+    model.learn(FAST["learning_starts"] + critic_steps)
+
+    assert model._n_updates == critic_steps and model.warm_start_phase == "critic_only"
+    assert model.logger.name_to_value["train/phase"] == "critic_only"
+    assert all(th.equal(value, model.actor.state_dict()[key]) for key, value in actor.items())
+    assert not all(th.equal(value, model.critic.state_dict()[key]) for key, value in critic.items())
+    if algo == "sac":
+        assert model.log_ent_coef.item() == pytest.approx(np.log(warm_start.initial_ent_coef))
+        assert model.ent_coef_optimizer is not None and not hasattr(model, "ent_coef_tensor")
+    model.learn(5, reset_num_timesteps=False)
+    assert not all(th.equal(value, model.actor.state_dict()[key]) for key, value in actor.items())
+    assert model.warm_start_phase == "free"
+
+
+def test_anchor_weight_and_actor_learning_rate_follow_their_schedules():
+    warm_start = WarmStart(anchor_weight=2.0, anchor_steps=4, actor_lr_ramp_steps=4)
+    assert [warm_start.anchor_weight_at(update) for update in range(6)] == [2.0, 1.5, 1.0, 0.5, 0.0, 0.0]
+    assert [warm_start.actor_lr_scale_at(update) for update in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]
+    assert WarmStart(anchor=None).anchor_weight_at(0) == 0.0
+
+
+@pytest.mark.parametrize("algo, anchor", [("sac", "mean"), ("sac", "kl"), ("td3", "mean")])
+def test_anchor_is_applied_logged_and_decays(semdice, algo, anchor):
+    warm_start = WarmStart(critic_warmup_steps=0, anchor=anchor, anchor_weight=2.0, anchor_steps=40, actor_lr_ramp_steps=8)
+    model = _warm_model(semdice, algo, warm_start, learning_rate=1e-2)
+    model.learn(FAST["learning_starts"] + 10)
+    values = model.logger.name_to_value
+    assert model._actor_updates == (10 if algo == "sac" else 5)
+    assert values["train/anchor_weight"] == warm_start.anchor_weight_at(model._actor_updates - 1)
+    assert values["train/anchor_distance"] > 0 and values["train/phase"] == "transition"
+    scale = warm_start.actor_lr_scale_at(model._actor_updates - 1)
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(1e-2 * scale)
+
+    model.learn(100, reset_num_timesteps=False)
+    assert model.logger.name_to_value["train/anchor_weight"] == 0.0 and model.warm_start_phase == "free"
+
+
+def test_anchor_keeps_the_actor_closer_to_the_pretrained_one(semdice):
+    def distance_after_training(anchor_weight: float) -> float:
+        anchor = "mean" if anchor_weight > 0 else None
+        warm_start = WarmStart(critic_warmup_steps=0, anchor=anchor, anchor_weight=anchor_weight, anchor_steps=1000)
+        model = _warm_model(semdice, "sac", warm_start, learning_rate=1e-2)
+        model.learn(FAST["learning_starts"] + 60)
+        return model.logger.name_to_value["train/anchor_distance"]
+
+    assert distance_after_training(100.0) < 0.5 * distance_after_training(0.0)
+
+
+@pytest.mark.parametrize("algo, warm_class, base", [("sac", WarmStartSAC, SAC), ("td3", WarmStartTD3, TD3)])
+def test_saved_warm_start_model_loads_with_the_base_class(semdice, tmp_path, algo, warm_class, base):
+    model = _warm_model(semdice, algo, WarmStart(critic_warmup_steps=10))
+    assert type(model) is warm_class
+    model.learn(FAST["learning_starts"] + 20)
+    model.save(tmp_path / "model.zip")
+
+    loaded = base.load(tmp_path / "model.zip")
+
+    assert type(loaded) is base
+    assert not {"warm_start", "pretrained_actor", "_actor_updates"} & set(vars(loaded))
+    observations = _sample(semdice.observation_space)
+    np.testing.assert_array_equal(_deterministic_actions(loaded, observations), _deterministic_actions(model, observations))
+    assert warm_class.load(tmp_path / "model.zip").warm_start is None
+
+
+BAD_WARM_STARTS = {
+    "negative critic steps": (dict(critic_warmup_steps=-1), "critic_warmup_steps must be an int >= 0"),
+    "negative anchor steps": (dict(anchor_steps=-5), "anchor_steps must be an int >= 0"),
+    "fractional ramp": (dict(actor_lr_ramp_steps=1.5), "actor_lr_ramp_steps must be an int >= 0"),
+    "negative weight": (dict(anchor_weight=-0.1), "anchor_weight must be a finite number >= 0"),
+    "unknown anchor": (dict(anchor="l2"), "anchor must be one of mean, kl or None"),
+    "anchor over no updates": (dict(anchor_steps=0), "anchor_steps must be > 0 with an anchor"),
+    "zero ent_coef": (dict(initial_ent_coef=0.0), "initial_ent_coef must be a finite number > 0"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_WARM_STARTS)
+def test_bad_warm_start_parameters_are_refused(case):
+    kwargs, message = BAD_WARM_STARTS[case]
+    with pytest.raises(ValueError, match=message):
+        WarmStart(**kwargs)
+
+
+def test_warm_start_needing_the_pretrained_model_is_refused_without_it(semdice):
+    with pytest.raises(ValueError, match="WarmStart anchor and match_exploration need the pre-trained model"):
+        WarmStartSAC("MlpPolicy", "Pendulum-v1", warm_start=WarmStart())
+    WarmStartSAC("MlpPolicy", "Pendulum-v1", warm_start=WarmStart(anchor=None, match_exploration=False))
+    with pytest.raises(ValueError, match="anchor='kl' needs a stochastic actor, not WarmStartTD3's"):
+        make_finetune_model("td3", "Pendulum-v1", semdice, warm_start=WarmStart(anchor="kl"))
+
+
+def test_exploration_matches_the_pretrained_actor(semdice):
+    sac = _warm_model(semdice, "sac", WarmStart(critic_warmup_steps=5, anchor=None))
+    sac.learn(FAST["learning_starts"] + 1)
+    observations = sac.replay_buffer.sample(2000).observations
+    with th.no_grad():
+        entropy = -semdice.actor.action_log_prob(observations)[1].mean().item()
+    assert sac.target_entropy == pytest.approx(entropy, abs=0.15) and sac.target_entropy != -1.0
+
+    td3 = _warm_model(semdice, "td3", WarmStart(critic_warmup_steps=5, anchor=None))
+    td3.learn(FAST["learning_starts"] + 1)
+    with th.no_grad():
+        samples = th.stack([semdice.actor(observations) for _ in range(20)])
+    np.testing.assert_allclose(td3.action_noise._sigma, samples.std(dim=0).pow(2).mean(dim=0).sqrt().numpy(), rtol=0.15)
+
+
+def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_path, capsys):
+    argv = ["--pretrained", str(semdice_zip), "--algo", "td3", "--env", "Pendulum-v1", "-n", "60", "--eval-freq", "60"]
+    argv += ["--eval-episodes", "1", "-f", str(tmp_path), "-params", "learning_starts:50", "batch_size:32", "--no-warm-start"]
+    main(argv)
+    out = capsys.readouterr().out
+    assert "settings (td3.yml's 'Pendulum-v1' entry, then --hyperparams; the rest SB3's defaults):" in out
+    # td3.yml's learning rate, gamma and noise; the flags' learning_starts and batch size.
+    assert "learning_rate=0.001" in out and "gamma=0.98" in out and "sigma=[0.1]" in out
+    assert "learning_starts=50, batch_size=32" in out
+    assert "architecture (the pre-trained model's; the file's policy, policy_kwargs ignored): net_arch=[32, 32]" in out
+    assert "warm start: off (plain hand-off)" in out
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--anchor-weight", "-1"], "error: WarmStart anchor_weight must be a finite number >= 0, not -1.0."),
+        (["--no-warm-start", "--anchor", "kl"], "error: --no-warm-start turns the warm start off: drop --anchor"),
+        (["-params", "unknown_setting:1"], "error: SAC.__init__() got an unexpected keyword argument 'unknown_setting'"),
+        (["-conf", "missing.yml"], "error: No hyperparameter file missing.yml"),
+    ],
+)
+def test_cli_user_errors_are_one_line(semdice_zip, flags, message):
+    command = [sys.executable, "-m", "sb3_semdice.finetune", "--pretrained", str(semdice_zip), "--env", "Pendulum-v1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "disable"}
+    result = subprocess.run([*command, *flags], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()] and result.stderr.startswith(message)
+
+
+def test_zoo_train_warm_starts_from_the_pretrained_model(semdice_zip, tmp_path, monkeypatch, capsys):
+    from sb3_semdice.zoo.cli import main as zoo_main
+
+    monkeypatch.chdir(tmp_path)
+    zoo_main([
+        "train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "80", "-f", "logs", "--eval-freq", "-1", "--seed", "0",
+        "--pretrained", str(semdice_zip), "--critic-warmup-steps", "20", "--num-threads", "1",
+        "--hyperparams", "learning_starts:50", "batch_size:32", "policy_kwargs:dict(net_arch=[32,32])",
+    ])  # fmt: skip
+    assert "Warm start: WarmStart(policy_warmup=True, critic_warmup_steps=20," in capsys.readouterr().out
+    run_dir = tmp_path / "logs" / "sac" / "Pendulum-v1_1"
+    model = SAC.load(run_dir / "Pendulum-v1.zip", buffer_size=1)
+    # 30 updates, 20 of them critic-only: the actor moved only in the last 10.
+    assert model._n_updates == 30
+    args = yaml.load((run_dir / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["warm_start"] == {**asdict(WarmStart()), "critic_warmup_steps": 20}

@@ -19,6 +19,7 @@ from rl_zoo3.utils import ALGOS
 
 import sb3_semdice
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
+from sb3_semdice.finetune import WarmStart, add_warm_start_arguments, warm_start_from_args
 from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
 from sb3_semdice.zoo.registration import ALGO, register
@@ -34,12 +35,15 @@ Each takes rl_zoo3's own arguments: `{PROG} train --help` lists them.
                 SEMDICE is evaluated (--eval-freq) and tuned (-optimize) by state entropy, not reward.
                 Extra flags: --pretrained PATH (a SEMDICE zip: initialise the SAC/TD3/DDPG actor from it)
                              --copy-critic     (with --pretrained: also the Q networks' hidden layers)
+                             --no-warm-start   (with --pretrained: the plain hand-off; see --help for the rest)
   enjoy         rl_zoo3.enjoy
   record_video  rl_zoo3.record_video (headless: MUJOCO_GL=egl for the URLB ids)
 """
 TRAIN_FLAGS_HELP = """sb3-semdice's flags (then rl_zoo3's):
   --pretrained PATH  zip of a pre-trained SEMDICE model: the SAC/TD3/DDPG model is initialised from it
   --copy-critic      with --pretrained, also copy the hidden layers of SEMDICE's Q networks
+  --no-warm-start    with --pretrained, the plain hand-off; the warm start's flags (--critic-warmup-steps,
+                     --anchor, ...) are those of `python -m sb3_semdice.finetune --help`
 """
 
 
@@ -130,23 +134,29 @@ def _playback() -> Iterator[None]:
 def train(argv: Sequence[str]) -> None:
     """
     ``rl_zoo3.train.train`` with :class:`SEMDICEExperimentManager`, sb3-semdice's hyperparameters by default,
-    and the ``--pretrained`` / ``--copy-critic`` flags.
+    and the ``--pretrained`` / ``--copy-critic`` / warm-start flags.
 
     :param argv: the arguments after ``train``
     """
     parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     parser.add_argument("--pretrained", default=None)
     parser.add_argument("--copy-critic", action="store_true")
+    add_warm_start_arguments(parser)
     ours, rest = parser.parse_known_args(argv)
     if ours.copy_critic and ours.pretrained is None:
         raise SystemExit("error: --copy-critic needs --pretrained PATH.")
+    warm_start = warm_start_from_args(ours)
+    if ours.pretrained is None and (ours.no_warm_start or warm_start != WarmStart()):
+        raise SystemExit("error: the warm-start flags need --pretrained PATH.")
     if "-h" in rest or "--help" in rest:
         print(TRAIN_FLAGS_HELP)
     else:
         rest = with_default_conf(rest)
     # Training never renders; dm-control reads MUJOCO_GL when the first URLB environment is made.
     os.environ.setdefault("MUJOCO_GL", "disable")
-    manager = functools.partial(SEMDICEExperimentManager, pretrained=ours.pretrained, copy_critic=ours.copy_critic)
+    manager = functools.partial(
+        SEMDICEExperimentManager, pretrained=ours.pretrained, copy_critic=ours.copy_critic, warm_start=warm_start
+    )
     with _patched(rl_zoo3.train, "ExperimentManager", manager), _script_argv("train", rest):
         rl_zoo3.train.train()
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import asdict
 from typing import Any
 
 import rl_zoo3.exp_manager
@@ -13,7 +15,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_semdice.evaluation import EntropyEvalCallback
 from sb3_semdice.finetune import ALGOS as FINETUNE_ALGOS
-from sb3_semdice.finetune import init_from_semdice
+from sb3_semdice.finetune import WarmStart, init_from_semdice, warm_start_class
 from sb3_semdice.zoo.callbacks import EntropyTrialEvalCallback, entropy_scale, single_env, states_per_evaluation
 from sb3_semdice.zoo.registration import ALGO
 
@@ -38,23 +40,38 @@ class SEMDICEExperimentManager(ExperimentManager):
       ``--eval-episodes`` episodes' worth of states), and ``-optimize`` maximises the state entropy
       (:class:`~sb3_semdice.zoo.callbacks.EntropyTrialEvalCallback`), with optuna pruning as usual.
     * ``pretrained``: the SAC/TD3/DDPG model rl_zoo3 creates is initialised from a SEMDICE zip with
-      :func:`~sb3_semdice.finetune.init_from_semdice` before training.
+      :func:`~sb3_semdice.finetune.init_from_semdice` before training, and by default warm-started: it is
+      then the algorithm's :func:`~sb3_semdice.finetune.warm_start_class`, whose zip the algorithm loads.
 
     :param args: rl_zoo3's positional arguments (see ``rl_zoo3.exp_manager.ExperimentManager``)
     :param pretrained: path of a SEMDICE zip to initialise the model from, or ``None``
     :param copy_critic: also initialise the Q networks' hidden layers from SEMDICE's
+    :param warm_start: with ``pretrained``: ``True`` for :class:`~sb3_semdice.finetune.WarmStart`'s defaults,
+        a ``WarmStart``, or ``False`` / ``None`` for the plain hand-off
     :param kwargs: rl_zoo3's keyword arguments
     """
 
-    def __init__(self, *args: Any, pretrained: str | None = None, copy_critic: bool = False, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        pretrained: str | None = None,
+        copy_critic: bool = False,
+        warm_start: WarmStart | bool | None = True,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(*args, **kwargs)
         self.pretrained = pretrained
         self.copy_critic = copy_critic
+        if pretrained is None or not warm_start:
+            self.warm_start = None
+        else:
+            self.warm_start = WarmStart() if warm_start is True else warm_start
         if pretrained is not None:
             self._check_pretrained(pretrained)
         # Recorded in args.yml next to rl_zoo3's own arguments.
         self.args.pretrained = pretrained
         self.args.copy_critic = copy_critic
+        self.args.warm_start = None if self.warm_start is None else asdict(self.warm_start)
 
     def _check_pretrained(self, pretrained: str) -> None:
         problems = []
@@ -66,15 +83,35 @@ class SEMDICEExperimentManager(ExperimentManager):
             problems.append("--pretrained and -i/--trained-agent both give the initial weights: pass one of them.")
         if not (os.path.isfile(pretrained) or os.path.isfile(f"{pretrained}.zip")):
             problems.append(f"--pretrained {pretrained}: no such file (pass the .zip that SEMDICE training saved).")
+        if self.warm_start is not None and not isinstance(self.warm_start, WarmStart):
+            problems.append(f"warm_start must be a WarmStart, True or False, not {self.warm_start!r}.")
         if problems:
             raise ValueError("\n".join(problems))
 
+    @contextmanager
+    def _warm_start_algorithm(self) -> Iterator[None]:
+        """Have rl_zoo3 build the algorithm's warm-start class, given the pre-trained model and the warm start."""
+        algos = rl_zoo3.exp_manager.ALGOS
+        original = algos[self.algo]
+        algos[self.algo] = functools.partial(
+            warm_start_class(original), pretrained=self.pretrained, warm_start=self.warm_start
+        )
+        try:
+            yield
+        finally:
+            algos[self.algo] = original
+
     def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
-        results = super().setup_experiment()
+        if self.warm_start is None:
+            results = super().setup_experiment()
+        else:
+            with self._warm_start_algorithm():
+                results = super().setup_experiment()
         if results is not None and self.pretrained is not None:
             model, _ = results
             init_from_semdice(model, self.pretrained, copy_critic=self.copy_critic)  # type: ignore[arg-type]
             print(f"Initialised the {self.algo.upper()} actor from {self.pretrained}")
+            print(f"Warm start: {self.warm_start if self.warm_start is not None else 'off (plain hand-off)'}")
         return results
 
     def create_callbacks(self) -> None:
