@@ -124,7 +124,7 @@ def check_backend(workers: int, ray_address: str | None) -> bool:
     distributed = workers > 1 or ray_address is not None
     if distributed and not ray_available():
         raise ValueError(
-            "workers > 1 and ray_address need Ray: pip install 'sb3-semdice[distributed]' (or use one worker)."
+            "more than one worker, or a ray_address, needs Ray: pip install 'sb3-semdice[distributed]' (or use one worker)."
         )
     return distributed
 

@@ -65,7 +65,15 @@ from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.baselines import APT  # noqa: E402
 from sb3_semdice.envs import urlb_env_id  # noqa: E402
 from sb3_semdice.evaluation import state_entropy  # noqa: E402
-from sb3_semdice.grid import GridRun, failure_message, load_json, relative_to, run_grid, save_json  # noqa: E402
+from sb3_semdice.grid import (  # noqa: E402
+    GridRun,
+    check_backend,
+    failure_message,
+    load_json,
+    relative_to,
+    run_grid,
+    save_json,
+)
 
 DOMAINS = ("walker", "quadruped", "jaco")
 DEFAULT_DOMAINS = ["walker", "quadruped"]
@@ -126,8 +134,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=1, help="runs at a time, on a local Ray (1: serially, no Ray)")
     parser.add_argument("--ray-address", default=None, help="run on this Ray cluster instead (e.g. auto)")
     args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error(f"--workers must be at least 1, got {args.workers}.")
+    try:
+        check_backend(args.workers, args.ray_address)
+    except ValueError as error:
+        parser.error(f"--workers / --ray-address: {error}")
     if args.eval_points < 1 or args.steps % args.eval_points:
         parser.error(f"--steps ({args.steps}) must be a positive multiple of --eval-points ({args.eval_points}).")
     return args

@@ -44,7 +44,15 @@ from tqdm import tqdm  # noqa: E402
 from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.envs import DOMAINS, TASKS, urlb_env_id  # noqa: E402
 from sb3_semdice.finetune import make_finetune_model  # noqa: E402
-from sb3_semdice.grid import GridRun, failure_message, load_json, relative_to, run_grid, save_json  # noqa: E402
+from sb3_semdice.grid import (  # noqa: E402
+    GridRun,
+    check_backend,
+    failure_message,
+    load_json,
+    relative_to,
+    run_grid,
+    save_json,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -397,8 +405,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if not 0 < args.eval_points <= args.finetune_steps:
         parser.error("--eval-points must be between 1 and --finetune-steps")
-    if args.workers < 1:
-        parser.error(f"--workers must be at least 1, got {args.workers}.")
+    try:
+        check_backend(args.workers, args.ray_address)
+    except ValueError as error:
+        parser.error(f"--workers / --ray-address: {error}")
     return args
 
 

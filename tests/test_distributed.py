@@ -23,6 +23,7 @@ import optuna
 import pytest
 from tqdm import tqdm
 
+from sb3_semdice import grid
 from sb3_semdice.grid import GridRun, load_json, merge_json, relative_to, run_grid
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -225,9 +226,16 @@ def test_grid_retries_once_then_reports(workers, tmp_path, request):
     assert (entries["square/3"]["pid"] == os.getpid()) == (workers == 1)
 
 
-def test_grid_refuses_bad_workers(tmp_path):
+def test_grid_refuses_bad_workers_and_ray_it_lacks(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="workers must be a positive integer"):
         run_grid([], tmp_path / "runs.json", tqdm(disable=True), workers=0)
+    monkeypatch.setattr(grid, "ray_available", lambda: False)
+    with pytest.raises(ValueError, match=re.escape("needs Ray: pip install 'sb3-semdice[distributed]'")):
+        run_grid([], tmp_path / "runs.json", tqdm(disable=True), ray_address="auto")
+    # Without Ray, one worker runs serially, as without the extra.
+    runs = [GridRun("square/2", "square 2", _square, (2,))]
+    assert run_grid(runs, tmp_path / "runs.json", tqdm(disable=True)) == []
+    assert load_json(tmp_path / "runs.json")["square/2"]["square"] == 4
 
 
 def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
