@@ -94,7 +94,13 @@ def test_train_semdice_pendulum(pendulum_run):
     assert model.num_timesteps == 300
     # --eval-freq measured the state entropy, and rl_zoo3's reward evaluation did not run.
     assert "state entropy=" in (pendulum_run / "train.log").read_text()
-    assert not (run_dir / "evaluations.npz").exists()
+    assert list(np.load(run_dir / "evaluations.npz")) == ["timesteps", "state_entropy"]
+
+
+def test_enjoy_load_best_after_eval_freq(pendulum_run):
+    # The entropy evaluation kept best_model.zip where rl_zoo3's own evaluation keeps it.
+    result = run("enjoy", "--algo", "semdice", "--env", "Pendulum-v1", "-f", "logs", "--load-best", "--no-render", "-n", "10", cwd=pendulum_run)
+    assert "Loading logs/semdice/Pendulum-v1_1/best_model.zip" in result.stdout
 
 
 def test_train_and_enjoy_urlb_pretraining(walker_run):
@@ -113,10 +119,11 @@ def test_train_and_enjoy_urlb_pretraining(walker_run):
 
 
 def test_optimize_maximises_state_entropy(tmp_path):
+    # buffer_size: at least the largest batch the sampler draws, 1024.
     run(
         "train", "--algo", "semdice", "--env", WALKER, "-n", "200", "-f", "logs", "--seed", "0", "--num-threads", "1",
         "-optimize", "--n-trials", "2", "--n-evaluations", "1", "--eval-episodes", "1", "--sampler", "random",
-        "--no-optim-plots", "--hyperparams", "learning_starts:100", "buffer_size:1000", cwd=tmp_path, timeout=180,
+        "--no-optim-plots", "--hyperparams", "learning_starts:100", "buffer_size:1024", cwd=tmp_path, timeout=180,
     )  # fmt: skip
     trials = read_report(tmp_path / "logs" / "semdice")
     assert [trial["state"] for trial in trials] == ["COMPLETE", "COMPLETE"]

@@ -12,6 +12,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
+import mujoco
 import rl_zoo3.enjoy
 import rl_zoo3.train
 import yaml
@@ -39,6 +41,10 @@ Each takes rl_zoo3's own arguments: `{PROG} train --help` lists them.
   enjoy         rl_zoo3.enjoy
   record_video  rl_zoo3.record_video (headless: MUJOCO_GL=egl for the URLB ids)
 """
+# What a wrong argument, file or environment raises: printed as one line, without a traceback
+# (rl_zoo3 checks its own arguments, such as a missing log folder, with assert).
+USER_ERRORS = (ValueError, TypeError, AssertionError, FileNotFoundError, FloatingPointError, gym.error.Error)
+
 TRAIN_FLAGS_HELP = """sb3-semdice's flags (then rl_zoo3's):
   --pretrained PATH  zip of a pre-trained SEMDICE model: the SAC/TD3/DDPG model is initialised from it
   --copy-critic      with --pretrained, also copy the hidden layers of SEMDICE's Q networks
@@ -121,6 +127,21 @@ class _PlaybackSEMDICE(SEMDICE):
 
 
 @contextmanager
+def _rendering_advice() -> Iterator[None]:
+    """Turn MuJoCo's failure to find an OpenGL backend into advice on ``MUJOCO_GL``."""
+    try:
+        yield
+    except (RuntimeError, mujoco.FatalError) as error:
+        if "OpenGL" not in str(error):
+            raise
+        backend = os.environ.get("MUJOCO_GL", "unset")
+        raise ValueError(
+            f"Rendering needs an OpenGL backend, and MUJOCO_GL={backend} gives none ({error}). "
+            "Set MUJOCO_GL=egl (headless, with a GPU driver) or MUJOCO_GL=osmesa (software); enjoy also takes --no-render."
+        ) from None
+
+
+@contextmanager
 def _playback() -> Iterator[None]:
     """rl_zoo3's algorithm table with :class:`_PlaybackSEMDICE` as SEMDICE."""
     original = ALGOS[ALGO]
@@ -169,7 +190,13 @@ def enjoy(argv: Sequence[str]) -> None:
     """
     if "--no-render" in argv:
         os.environ.setdefault("MUJOCO_GL", "disable")
-    with _playback(), _script_argv("enjoy", argv):
+    elif sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # Else GLFW aborts the process from C, past any Python error handling.
+        raise ValueError(
+            "enjoy renders in a window, and this machine has no display (DISPLAY is unset): pass --no-render, "
+            "or save a video with record_video and MUJOCO_GL=egl."
+        )
+    with _playback(), _script_argv("enjoy", argv), _rendering_advice():
         rl_zoo3.enjoy.enjoy()
 
 
@@ -179,7 +206,7 @@ def record_video(argv: Sequence[str]) -> None:
 
     :param argv: the arguments after ``record_video``
     """
-    with _playback(), _script_argv("record_video", argv):
+    with _playback(), _script_argv("record_video", argv), _rendering_advice():
         runpy.run_module("rl_zoo3.record_video", run_name="__main__")
 
 
@@ -203,4 +230,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if command not in COMMANDS:
         raise SystemExit(f"{USAGE}\nerror: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.")
     register()
-    COMMANDS[command](rest)
+    try:
+        COMMANDS[command](rest)
+    except USER_ERRORS as error:
+        # SystemExit prints its message to stderr and exits with status 1.
+        raise SystemExit(f"{PROG} {command}: error: {' '.join(str(error).split())}") from None

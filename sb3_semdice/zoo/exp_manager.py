@@ -131,6 +131,9 @@ class SEMDICEExperimentManager(ExperimentManager):
                     eval_freq=self.eval_freq,
                     n_states=states_per_evaluation(env, self.n_eval_episodes),
                     scale=entropy_scale(env),
+                    # Where rl_zoo3's EvalCallback keeps them, for enjoy --load-best.
+                    best_model_save_path=self.save_path,
+                    log_path=self.save_path,
                     verbose=self.verbose,
                 )
             )
