@@ -645,7 +645,8 @@ class SEMDICE(OffPolicyAlgorithm):
         """
         losses = {}
         if self.log_ent_coef is not None:
-            losses["ent_coef_loss"] = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy).mean())
+            # A 0-d loss, as the other terms: log_ent_coef has shape [1].
+            losses["ent_coef_loss"] = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy).mean()).sum()
         if self.log_alpha is not None:
             losses["alpha_loss"] = -(self.log_alpha * (f_divergence.detach() - self.target_divergence)).sum()
         return losses
