@@ -156,12 +156,19 @@ def _check_distinct(states: np.ndarray, k: int) -> None:
         )
 
 
-def _make_env(env: gym.Env | str, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+def _check_env(env: Any) -> None:
+    """Refuse an environment the protocol cannot roll out."""
     if isinstance(env, VecEnv):
         raise TypeError(
             "Pass a gymnasium.Env or an environment id, not a VecEnv: the protocol measures raw observations "
             "of complete episodes, which VecEnv auto-resets and VecNormalize would change."
         )
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(f"The environment must be a gymnasium.Env or an environment id, got {type(env).__name__}.")
+
+
+def _make_env(env: gym.Env | str, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+    _check_env(env)
     if isinstance(env, str):
         import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
 
@@ -198,9 +205,12 @@ def collect_states(
             "The model was trained on VecNormalize-d observations, which its predict() expects; "
             "state_entropy feeds it raw observations of a gymnasium.Env. Train without VecNormalize."
         )
+    is_random = model is None or (isinstance(model, str) and model == "random")
+    if not (is_random or callable(getattr(model, "predict", None))):
+        raise TypeError(f"model must be an SB3 model (anything with SB3's predict), None or 'random', got {model!r}.")
     owns_env = isinstance(env, str)
     env = _make_env(env)
-    if model is None or (isinstance(model, str) and model == "random"):
+    if is_random:
         model = RandomPolicy(env.action_space, seed=seed)
     device = th.device(getattr(model, "device", "cpu"))
     cuda_devices = [device.index or 0] if device.type == "cuda" else []
@@ -331,6 +341,7 @@ class EntropyEvalCallback(BaseCallback):
         self.eval_env_spec = eval_env if eval_env is not None else env_id
         if self.eval_env_spec is not None:
             # Now, not at the first evaluation eval_freq steps into training.
+            _check_env(self.eval_env_spec)
             named_scale(scale, self.eval_env_spec)
         self.eval_freq = eval_freq
         self.n_states = n_states

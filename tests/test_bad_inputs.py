@@ -15,6 +15,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
 from sb3_semdice import SEMDICE
@@ -187,11 +188,14 @@ class _ConstantEnv(gym.Env):
         (dict(n_states=5, k=5), ValueError, "n_states=5 must exceed k=5"),
         (dict(scale="pendulum"), ValueError, "Unknown scale 'pendulum'"),
         (dict(scale=None), ValueError, "No shipped entropy scale for environment 'Pendulum-v1'"),
+        (dict(model="randomly"), TypeError, "model must be an SB3 model .*, got 'randomly'"),
+        (dict(env=make_vec_env(ENV)), TypeError, "not a VecEnv"),
+        (dict(env=3), TypeError, "The environment must be a gymnasium.Env or an environment id, got int"),
     ],
 )
 def test_state_entropy_refuses(kwargs, error, message):
     with pytest.raises(error, match=message):
-        state_entropy(None, ENV, **{"n_states": 100, "k": 3, "scale": "none", **kwargs})
+        state_entropy(**{"model": None, "env": ENV, "n_states": 100, "k": 3, "scale": "none", **kwargs})
 
 
 def test_identical_states_get_a_clear_error():
@@ -239,6 +243,7 @@ def test_state_entropy_from_threads_matches_a_serial_call():
         (dict(env_id=WALKER, eval_freq=0), ValueError, "eval_freq must be an int >= 1"),
         (dict(env_id=WALKER, k=0), ValueError, "k must be >= 1"),
         (dict(env_id=WALKER, n_states=10, k=12), ValueError, "n_states=10 must exceed k=12"),
+        (dict(eval_env=make_vec_env(ENV), scale="none"), TypeError, "not a VecEnv"),
     ],
 )
 def test_entropy_callback_refuses_at_construction(kwargs, error, message):
