@@ -86,8 +86,8 @@ def _machine_postgres() -> Iterator[str]:
         yield f"postgresql+psycopg://semdice@127.0.0.1:{port}/study"
     finally:
         if server is not None:
-            # PostgreSQL's fast shutdown: SIGTERM would wait for every client to disconnect.
-            server.send_signal(signal.SIGINT)
+            # PostgreSQL's immediate shutdown (the data goes with the folder): SIGTERM would wait for every client.
+            server.send_signal(signal.SIGQUIT)
             server.wait(timeout=30)
         shutil.rmtree(folder, ignore_errors=True)
 
