@@ -215,4 +215,4 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
 def failure_message(failed: Sequence[GridRun]) -> str:
     """:return: the error a script exits with when runs of its grid failed"""
     names = ", ".join(run.name for run in failed)
-    return f"error: {len(failed)} run(s) failed {ATTEMPTS} times: {names}. The others are cached; run again to retry these."
+    return f"error: {len(failed)} run(s) failed: {names}. The others are cached; run again to retry these."

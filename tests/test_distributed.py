@@ -207,7 +207,7 @@ def local_ray() -> Iterator[None]:
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_grid_retries_once_then_reports(workers, tmp_path, request):
+def test_grid_retries_once_then_reports(workers, tmp_path, request, capsys):
     if workers > 1:
         request.getfixturevalue("local_ray")
     cache = tmp_path / "runs.json"
@@ -224,6 +224,9 @@ def test_grid_retries_once_then_reports(workers, tmp_path, request):
     assert set(entries) == {"square/3", "flaky"}
     assert entries["square/3"]["square"] == 9 and entries["flaky"] == {"attempt": "second"}
     assert (entries["square/3"]["pid"] == os.getpid()) == (workers == 1)
+    out = capsys.readouterr().out
+    assert "flaky failed (attempt 1 of 2, retrying)" in out and "flaky failed (attempt 2" not in out
+    assert "broken failed (attempt 2 of 2, giving up)" in out and "this run always fails" in out
 
 
 def test_grid_refuses_bad_workers_and_ray_it_lacks(tmp_path, monkeypatch):
@@ -287,7 +290,7 @@ def test_failed_benchmark_runs_are_named_and_the_rest_cached(tmp_path, monkeypat
         "--n-states", "50", "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"),
         "--cache", str(cache), "--no-progress",
     ]  # fmt: skip
-    with pytest.raises(SystemExit, match=r"2 run\(s\) failed 2 times: walker/apt/seed0, walker/apt/seed1"):
+    with pytest.raises(SystemExit, match=r"2 run\(s\) failed: walker/apt/seed0, walker/apt/seed1"):
         benchmark.main(argv)
     assert sorted(key.rsplit("/", 1)[0] for key in load_json(cache)) == ["walker/random/seed0", "walker/random/seed1"]
     assert not (tmp_path / "out.json").exists()
@@ -309,3 +312,21 @@ def test_finetune_study_grid_on_ray(local_ray, tmp_path):
     assert json.loads((tmp_path / "study.json").read_text()) == json.loads(json.dumps(results))
     assert {run["init"] for run in results["runs"]} == {"scratch", "semdice"}
     assert all(run["timesteps"] == [0, 200] for run in results["runs"])
+
+
+def test_study_fine_tuning_fails_with_its_pretraining_and_the_rest_is_cached(tmp_path, monkeypatch):
+    study = _load_script("finetune_study")
+
+    def pretraining_crashes(*args, **kwargs):
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(study, "pretrain", pretraining_crashes)
+    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
+    argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
+    argv += ["--eval-points", "1", "--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
+    argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache")]
+    failed = "2 run\\(s\\) failed: pre-training SEMDICE on walker, seed 0, SAC from SEMDICE on walker stand, seed 0"
+    with pytest.raises(SystemExit, match=failed):
+        study.main(argv)
+    (folder,) = (tmp_path / "cache").iterdir()
+    assert set(load_json(folder / "runs.json")) == {"walker/stand/scratch/seed0"}
