@@ -150,7 +150,9 @@ def weighted_entropy(log_weights: th.Tensor, log_density: th.Tensor) -> th.Tenso
     :return: The estimate, a scalar tensor.
     """
     log_rho = th.log_softmax(log_weights, dim=0) + math.log(log_weights.shape[0])
-    return -(log_rho.exp() * (log_rho + log_density)).mean()
+    rho = log_rho.exp()
+    # Points of weight 0 contribute 0 (rho log rho -> 0), not 0 * -inf.
+    return -th.where(rho > 0, rho * (log_rho + log_density), 0.0).mean()
 
 
 def effective_sample_fraction(log_weights: th.Tensor) -> th.Tensor:

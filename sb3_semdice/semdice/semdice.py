@@ -10,6 +10,8 @@ import pickle
 import warnings
 import zipfile
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -59,6 +61,10 @@ _DUAL_RECORDS = (
 _RECORDED = (*_DUAL_RECORDS, "q_loss", "actor_loss", "log_density_std", "density_dim", "ent_coef", "alpha")
 # How an error names each checked term.
 _TERMS = {
+    "observations": "batch's observations",
+    "next_observations": "batch's next observations",
+    "actions": "batch's actions",
+    "initial_observations": "batch's initial observations",
     "initial_state_term": "dual loss's initial-state term",
     "divergence_term": "dual loss's f-divergence term",
     "log_partition_term": "dual loss's log-sum-exp term",
@@ -201,6 +207,27 @@ def _check_observation_finite(observation: Any, what: str, step: int, env_index:
             f"SEMDICE: {what}{where} of env {env_index} holds NaN or inf at env step {step}: SEMDICE's k-NN density and "
             "networks need finite states. Fix the env, or wrap it (e.g. clip or replace non-finite values)."
         )
+
+
+@contextmanager
+def _distribution_validation(enabled: bool) -> Iterator[None]:
+    """Set torch.distributions' default argument validation inside the block, and restore it."""
+    previous = th.distributions.Distribution._validate_args
+    th.distributions.Distribution.set_default_validate_args(enabled)
+    try:
+        yield
+    finally:
+        th.distributions.Distribution.set_default_validate_args(previous)
+
+
+def _batch_sums(replay_data: Any, with_initial_observations: bool) -> dict[str, th.Tensor]:
+    """Each array of a batch summed: NaN or inf exactly when an entry is (finite sums of sane data do not overflow)."""
+    names = ["observations", "next_observations", "actions"] + (["initial_observations"] if with_initial_observations else [])
+    sums = {}
+    for name in names:
+        array = getattr(replay_data, name)
+        sums[name] = sum(value.sum() for value in array.values()) if isinstance(array, dict) else array.sum()
+    return sums
 
 
 def _gradient_norm(optimizer: th.optim.Optimizer) -> th.Tensor:
@@ -450,6 +477,13 @@ class SEMDICE(OffPolicyAlgorithm):
                 f'initial_state="p0" needs the first observation of each episode, which {self.replay_buffer_class.__name__} '
                 'does not store: use DICEReplayBuffer (the default) or initial_state="data".'
             )
+        if issubclass(self.replay_buffer_class, _EpisodeStartTracker):
+            # Only "p0" reads the episodes' first observations; "data" mode then holds exactly SB3's arrays.
+            self.replay_buffer_kwargs = {"store_initial_observations": self.initial_state == "p0", **self.replay_buffer_kwargs}
+            if self.initial_state == "p0" and not self.replay_buffer_kwargs["store_initial_observations"]:
+                raise ValueError(
+                    'initial_state="p0" reads the episodes\' first observations: do not pass store_initial_observations=False.'
+                )
         super()._setup_model()
         self._create_aliases()
         self.divergence = get_f_divergence(self.f_divergence)
@@ -525,6 +559,24 @@ class SEMDICE(OffPolicyAlgorithm):
                 _check_observation_finite(terminal, "a terminal observation", self.num_timesteps, env_index)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[arg-type]
 
+    def load_replay_buffer(self, path: str | os.PathLike | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        previous = self.replay_buffer
+        super().load_replay_buffer(path, truncate_last_traj)
+        loaded = self.replay_buffer
+        if self.initial_state == "p0" and not getattr(loaded, "store_initial_observations", False):
+            self.replay_buffer = previous
+            raise ValueError(
+                f"{path} holds a {type(loaded).__name__} without the episodes' first observations, which "
+                'initial_state="p0" reads: load it into a model with initial_state="data", or collect it with initial_state="p0".'
+            )
+        observations = loaded.observations if isinstance(loaded.observations, dict) else {None: loaded.observations}
+        for key, array in observations.items():
+            held = array if loaded.full else array[: loaded.pos]
+            if not np.isfinite(held).all():
+                self.replay_buffer = previous
+                where = f" (key {key!r})" if key is not None else ""
+                raise ValueError(f"{path} holds NaN or inf observations{where}: SEMDICE cannot learn from them.")
+
     def _named_optimizers(self) -> dict[str, th.optim.Optimizer]:
         """Every optimizer, by what it trains."""
         optimizers = {"actor": self.actor.optimizer, "Q networks": self.critic.optimizer, "nu and mu": self.policy.dual_optimizer}
@@ -538,13 +590,16 @@ class SEMDICE(OffPolicyAlgorithm):
         self.policy.set_training_mode(True)
         self._update_learning_rate(list(self._named_optimizers().values()))
         records: list[dict[str, th.Tensor]] = []
-        for _ in range(gradient_steps):
-            if self.use_sde:
-                # A fresh noise matrix per step, as SAC does: the old one is part of the previous step's graph.
-                self.actor.reset_noise()
-            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            records.append(self._update(replay_data))
-            self._n_updates += 1
+        # torch's argument checks would stop a non-finite batch deep inside the actor's Normal, with a
+        # message that names neither the array nor the step; _backward_and_check names both.
+        with _distribution_validation(False):
+            for _ in range(gradient_steps):
+                if self.use_sde:
+                    # A fresh noise matrix per step, as SAC does: the old one is part of the previous step's graph.
+                    self.actor.reset_noise()
+                replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+                records.append(self._update(replay_data))
+                self._n_updates += 1
         means = th.stack([th.stack([record[name] for record in records]).mean() for name in _RECORDED]).cpu()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for name, value in zip(_RECORDED, means.tolist()):
@@ -566,7 +621,7 @@ class SEMDICE(OffPolicyAlgorithm):
         temperature_losses = self._temperature_losses(actor["log_prob"], dual["f_divergence"])
         losses = {"dual_loss": dual["dual_loss"], "q_loss": q_loss, "actor_loss": actor["actor_loss"], **temperature_losses}
         parts = {name: dual[name] for name in ("initial_state_term", "divergence_term", "log_partition_term")}
-        self._backward_and_check(losses, parts)
+        self._backward_and_check(losses, {**_batch_sums(replay_data, self.initial_state == "p0"), **parts})
         for optimizer in self._named_optimizers().values():
             optimizer.step()
         self._clamp_alpha()
@@ -651,19 +706,19 @@ class SEMDICE(OffPolicyAlgorithm):
             losses["alpha_loss"] = -(self.log_alpha * (f_divergence.detach() - self.target_divergence)).sum()
         return losses
 
-    def _backward_and_check(self, losses: dict[str, th.Tensor], parts: dict[str, th.Tensor]) -> None:
+    def _backward_and_check(self, losses: dict[str, th.Tensor], inputs: dict[str, th.Tensor]) -> None:
         """
-        Take every loss's gradient, then, before any optimizer steps, raise if a loss, one of the
-        dual's ``parts`` or a gradient is NaN or infinite, naming the first such term. The losses'
-        graphs are disjoint (each reads the others' outputs detached), so one backward each gives
-        each optimizer its own gradient.
+        Take every loss's gradient, then, before any optimizer steps, raise if one of the ``inputs``
+        (the batch's arrays, summed, and the dual's parts), a loss or a gradient is NaN or infinite,
+        naming the first such term. The losses' graphs are disjoint (each reads the others' outputs
+        detached), so one backward each gives each optimizer its own gradient.
         """
         optimizers = self._named_optimizers()
         for optimizer in optimizers.values():
             optimizer.zero_grad()
         for loss in losses.values():
             loss.backward()
-        checked = {**parts, **losses}
+        checked = {**inputs, **losses}
         names = [_TERMS[name] for name in checked] + [f"gradient of the {name}" for name in optimizers]
         values = th.stack([*checked.values(), *(_gradient_norm(optimizer) for optimizer in optimizers.values())]).detach()
         finite = th.isfinite(values)

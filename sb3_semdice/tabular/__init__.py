@@ -24,9 +24,10 @@ from sb3_semdice.tabular.mdp import (
     state_occupancy,
     uniform_policy,
 )
-from sb3_semdice.tabular.semdice import semdice
+from sb3_semdice.tabular.semdice import dual_value, semdice
 
 __all__ = [
+    "dual_value",
     "FDivergence",
     "PolicyMixture",
     "TabularMDP",

@@ -186,6 +186,29 @@ def _check_inputs(mdp: TabularMDP, data_occupancy: np.ndarray, alpha: float) -> 
     return data_occupancy
 
 
+def dual_value(
+    mdp: TabularMDP, data_occupancy: np.ndarray, alpha: float, nu: np.ndarray, mu: np.ndarray, f: str = "soft_chisq"
+) -> float:
+    """
+    The dual L(nu, mu) at given state functions (the module docstring's formula).
+
+    :param mdp: the MDP
+    :param data_occupancy: d_D, a state-action distribution [S, A]
+    :param alpha: strength of the f-divergence regulariser, > 0
+    :param nu: nu(s), shape [S]
+    :param mu: mu(s), shape [S]
+    :param f: ``"soft_chisq"``, ``"chisq"`` or ``"kl"``
+    :return: the value; only the states the data can hold enter it, as in :func:`semdice`
+    """
+    divergence = get_divergence(f)
+    problem = _build_problem(mdp, _check_inputs(mdp, data_occupancy, alpha))
+    # L is invariant under (nu + c / (1 - gamma), mu + c): shift to the solver's pin mu = 0 at its first state.
+    shift = -float(mu[problem.states[0]])
+    nu_local = np.asarray(nu, dtype=np.float64)[problem.states] + shift / (1 - mdp.gamma)
+    mu_local = np.asarray(mu, dtype=np.float64)[problem.states] + shift
+    return _dual_value(problem, divergence, alpha, np.concatenate([nu_local, mu_local[1:]]))
+
+
 def semdice(
     mdp: TabularMDP,
     data_occupancy: np.ndarray,

@@ -1,0 +1,100 @@
+"""
+Faults injected into training: the package's own error names the cause and the step, and the
+model in memory stays finite, can be saved, and learns on afterwards.
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_semdice import SEMDICE
+
+TINY = dict(learning_starts=64, batch_size=32, policy_kwargs=dict(net_arch=[32, 32], state_net_arch=[32, 32]), seed=0)
+
+
+class NaNAtStep(gym.Wrapper):
+    """Returns a NaN observation at one given env step (counted over the wrapper's life)."""
+
+    def __init__(self, env: gym.Env, nan_step: int):
+        super().__init__(env)
+        self.nan_step = nan_step
+        self.steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        if self.steps == self.nan_step:
+            obs = np.full_like(obs, np.nan)
+        return obs, reward, terminated, truncated, info
+
+
+def _all_finite(model: SEMDICE) -> bool:
+    return all(bool(th.isfinite(p).all()) for p in model.policy.parameters())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nan_observation_is_reported_when_collected(seed, tmp_path):
+    nan_step = int(np.random.default_rng(seed).integers(10, 150))
+    model = SEMDICE("MlpPolicy", NaNAtStep(gym.make("Pendulum-v1"), nan_step), **TINY)
+    with pytest.raises(FloatingPointError, match=rf"observation from the env of env 0 holds NaN or inf at env step {nan_step}"):
+        model.learn(200)
+    assert _all_finite(model)
+    model.save(tmp_path / "model.zip")
+    resumed = SEMDICE.load(tmp_path / "model.zip", env=gym.make("Pendulum-v1"))
+    resumed.learn(100)
+    assert _all_finite(resumed)
+
+
+def test_nan_weights_are_refused_before_learning():
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
+    with th.no_grad():
+        model.actor.mu.weight[0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"actor's weights 'mu.weight' hold NaN"):
+        model.learn(100)
+
+
+@pytest.mark.parametrize("bad_call", [1, 2])
+def test_nan_batch_in_a_middle_gradient_step_changes_no_weight(bad_call):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
+    model.learn(80)
+    sample = model.replay_buffer.sample
+    calls = []
+
+    def sample_with_a_nan_batch(*args, **kwargs):
+        batch = sample(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == bad_call + 1:
+            batch.observations[3, 1] = float("nan")
+        return batch
+
+    model.replay_buffer.sample = sample_with_a_nan_batch
+    updates_before = model._n_updates
+    with pytest.raises(FloatingPointError, match=rf"batch's observations is nan at update {updates_before + bad_call + 1} "):
+        model.train(gradient_steps=4, batch_size=32)
+    # The good steps before the bad one went through; the bad one changed nothing.
+    assert model._n_updates == updates_before + bad_call
+    assert _all_finite(model)
+
+
+def test_loaded_replay_buffer_with_nan_observations_is_refused(tmp_path):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
+    model.learn(70)
+    model.replay_buffer.observations[5] = np.nan
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    fresh = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
+    previous = fresh.replay_buffer
+    with pytest.raises(ValueError, match="buffer.pkl holds NaN or inf observations"):
+        fresh.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert fresh.replay_buffer is previous
+
+
+def test_buffer_without_first_observations_is_refused_by_p0(tmp_path):
+    data_model = SEMDICE("MlpPolicy", "Pendulum-v1", initial_state="data", **TINY)
+    data_model.learn(70)
+    data_model.save_replay_buffer(tmp_path / "buffer.pkl")
+    p0_model = SEMDICE("MlpPolicy", "Pendulum-v1", initial_state="p0", **TINY)
+    previous = p0_model.replay_buffer
+    with pytest.raises(ValueError, match="without the episodes' first observations"):
+        p0_model.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert p0_model.replay_buffer is previous
