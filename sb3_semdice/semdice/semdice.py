@@ -287,7 +287,10 @@ class SEMDICE(OffPolicyAlgorithm):
         size, the paper's choice), ``"intrinsic"`` (a running maximum-likelihood estimate of the
         data's intrinsic dimension from the same k-NN distances; observations usually fill far fewer
         dimensions than they have coordinates, and the coordinate count then overstates how much
-        the density varies across the batch) or a positive int.
+        the density varies across the batch) or a positive int. The exponent tempers the proposal:
+        on data that fill m < dim dimensions r scales as p^(-1/m), so -dim log r = (dim/m) log p, the
+        proposal is p^(dim/m), and the objective gains a novelty bonus (dim/m - 1) E[-log d_D], as in
+        the authors' code; ``"intrinsic"`` removes it, and an int between m and dim sets it.
     :param knn_standardize: Divide each observation dimension by its running standard deviation
         before the k-NN search, so that every dimension counts alike in the distances; otherwise
         the dimensions with the largest raw spread (e.g. joint velocities) decide them.
