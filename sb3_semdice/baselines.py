@@ -1,10 +1,10 @@
 """
-Baselines for reward-free pre-training, run in the same harness as SEMDICE (DESIGN.md §5).
+Baselines for reward-free pre-training, run in the same harness as SEMDICE (README, "Evaluation protocol").
 
 * :class:`APT`: SB3 ``SAC`` on APT's particle-based intrinsic reward (Liu & Abbeel, 2021, as in URLB),
   r(s) = log(c + mean distance from s to its k nearest neighbours among the sampled batch),
   computed at sample time by :class:`APTReplayBuffer`. It maximises the entropy of the replay
-  buffer's states, the objective SEMDICE's paper argues is biased (DESIGN.md §1).
+  buffer's states, the objective SEMDICE's paper argues is biased.
 * :class:`RandomPolicy`: uniformly random actions behind SB3's ``predict`` signature.
 """
 

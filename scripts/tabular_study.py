@@ -1,6 +1,6 @@
 """Tabular study: exact state entropy versus number of collected trajectories on random MDPs.
 
-Protocol (the paper's tabular experiment, §5 of DESIGN.md): every method starts from the uniform
+Protocol (the paper's tabular experiment): every method starts from the uniform
 policy and, for each of ``--trajectories`` rounds,
 
 1. collects one episode in the TRUE MDP with its current policy: s0 ~ p0, and after each step the

@@ -1,4 +1,4 @@
-"""Exactness tests of the tabular SEMDICE solver, its references and baselines (DESIGN §2, §5)."""
+"""Exactness tests of the tabular SEMDICE solver, its references and baselines."""
 
 import importlib.util
 import itertools

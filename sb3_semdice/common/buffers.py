@@ -2,7 +2,7 @@
 Replay buffers that remember, for every transition, the first observation of its episode.
 
 SEMDICE's ``initial_state="p0"`` mode estimates the initial-state term of its dual,
-(1 - gamma) E_{s0 ~ p0}[nu(s0)], from these stored observations (DESIGN.md §3).
+(1 - gamma) E_{s0 ~ p0}[nu(s0)], from these stored observations.
 
 A copy of the first observation per transition would add 42 % to SB3's memory on walker (46 % on
 quadruped), and even a 32-bit index per transition would add 1.8 %. So the buffers keep, per env, a small table of the episodes they hold: the step at which

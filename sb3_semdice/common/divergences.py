@@ -1,7 +1,7 @@
 """
 The f-divergence families SEMDICE regularises with.
 
-For each family we need four small functions of a tensor (DESIGN.md §2):
+For each family we need four small functions of a tensor:
 
 * ``f(x)``: the generator, D_f(d || d_D) = E_{d_D}[f(d / d_D)];
 * ``f_prime_inv(y)``: the inverse of its derivative, which gives the closed-form

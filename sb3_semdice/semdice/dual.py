@@ -1,7 +1,7 @@
 """
 SEMDICE's dual loss on a batch, as a pure function of the state functions' values.
 
-The dual of DESIGN §2,
+SEMDICE's dual,
 
     L(nu, mu) = (1 - gamma) E_p0[nu(s0)] + alpha E_D[f*_+(e / alpha)] + log sum_s exp(-mu(s)),
     e(s, a, s') = mu(s) + gamma (1 - done) nu(s') - nu(s),

@@ -1,4 +1,4 @@
-"""Finite-MDP SEMDICE: the exact dual solver, the exact optimum and baselines (DESIGN §2, §5)."""
+"""Finite-MDP SEMDICE: the exact dual solver, the exact optimum and baselines."""
 
 from sb3_semdice.tabular.baselines import (
     PolicyMixture,

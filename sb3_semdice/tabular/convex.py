@@ -1,4 +1,4 @@
-"""Reference solutions of the primal programs of DESIGN §2 with a conic solver (cvxpy + Clarabel)."""
+"""Reference solutions of SEMDICE's primal programs with a conic solver (cvxpy + Clarabel)."""
 
 import cvxpy as cp
 import numpy as np

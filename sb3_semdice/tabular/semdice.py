@@ -1,4 +1,4 @@
-"""Tabular SEMDICE: the exact solution of the dual of DESIGN §2 on a finite MDP.
+"""Tabular SEMDICE: the exact solution of SEMDICE's dual on a finite MDP.
 
 The dual
 
