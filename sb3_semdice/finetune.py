@@ -210,9 +210,11 @@ def _copy_critic_hidden_layers(model: SAC | TD3, semdice: SEMDICE) -> None:
     # A features extractor shared with the actor already holds the actor's copy.
     if model.critic.features_extractor is not model.actor.features_extractor:
         model.critic.features_extractor.load_state_dict(semdice.critic.features_extractor.state_dict())
-    for target_q, source_q in zip(model.critic.q_networks, semdice.critic.q_networks, strict=True):
-        for target, source in zip(_linear_layers(target_q)[:-1], _linear_layers(source_q)[:-1], strict=True):
-            target.load_state_dict(source.state_dict())
+    # SEMDICE's Q head i, in the layout of SB3's q_networks[i], with the model's own output layer.
+    for index, target_q in enumerate(model.critic.q_networks):
+        state = semdice.critic.q_network_state_dict(index)
+        state.update({f"{len(target_q) - 1}.{key}": value for key, value in target_q[-1].state_dict().items()})
+        target_q.load_state_dict(state)
     model.critic_target.load_state_dict(model.critic.state_dict())
 
 

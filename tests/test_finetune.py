@@ -140,13 +140,19 @@ def test_copy_critic_copies_hidden_layers_only(semdice, algo):
 
     init_from_semdice(model, semdice, copy_critic=True)
 
-    for q_net, source, fresh in zip(model.critic.q_networks, semdice.critic.q_networks, fresh_outputs, strict=True):
+    assert len(model.critic.q_networks) == semdice.critic.n_critics == 2
+    for index, (q_net, fresh) in enumerate(zip(model.critic.q_networks, fresh_outputs, strict=True)):
+        source = semdice.critic.q_network_state_dict(index)
         hidden = [i for i, layer in enumerate(q_net) if isinstance(layer, nn.Linear)][:-1]
         assert len(hidden) == 2
         for i in hidden:
-            _assert_same_state(q_net[i], source[i])
+            for key, value in q_net[i].state_dict().items():
+                th.testing.assert_close(value, source[f"{i}.{key}"], atol=0, rtol=0)
         th.testing.assert_close(q_net[-1].weight, fresh, atol=0, rtol=0)
-        assert not th.allclose(q_net[-1].weight, source[-1].weight)
+        assert not th.allclose(q_net[-1].weight, source[f"{len(q_net) - 1}.weight"])
+    # The heads differ, so each got its own.
+    first, second = (q_net[0].weight for q_net in model.critic.q_networks)
+    assert not th.equal(first, second)
     _assert_same_state(model.critic_target, model.critic)
     _assert_optimizer_holds(model.critic.optimizer, model.critic)
 

@@ -177,8 +177,9 @@ def test_finetune_sac_from_pretrained_semdice(pendulum_run):
     semdice = SEMDICE.load(pretrained, buffer_size=1)
     for key, value in semdice.actor.state_dict().items():
         assert th.equal(sac.actor.state_dict()[key], value), key
-    assert th.equal(sac.critic.qf0[0].weight, semdice.critic.qf0[0].weight)
-    assert not th.equal(sac.critic.qf0[-1].weight, semdice.critic.qf0[-1].weight)
+    semdice_head = semdice.critic.q_network_state_dict(0)
+    assert th.equal(sac.critic.qf0[0].weight, semdice_head["0.weight"])
+    assert not th.equal(sac.critic.qf0[-1].weight, semdice_head[f"{len(sac.critic.qf0) - 1}.weight"])
     args = yaml.load((run_dir / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
     assert args["pretrained"] == str(pretrained) and args["copy_critic"] is True
     # sac.yml's Pendulum-v1 entry, which rl_zoo3's own sac.yml does not have in this shape.

@@ -1,19 +1,21 @@
 """
-SEMDICE's networks: a SAC-shaped actor, twin Q networks, and the state functions nu and mu.
+SEMDICE's networks: a SAC-shaped actor, an ensemble of Q networks, and the state functions nu and mu.
 
-The actor and critic are SB3's own ``Actor`` and ``ContinuousCritic``, so that a trained
-SEMDICE actor is an exact weight copy away from an SB3 ``SAC`` actor.
+The actor is SB3's own ``Actor``, so that a trained SEMDICE actor is an exact weight copy away
+from an SB3 ``SAC`` actor. The Q networks are one :class:`EnsembleCritic` whose head i holds
+exactly the weights of SB3's ``ContinuousCritic.q_networks[i]`` (``q_network_state_dict``).
 """
 
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Any
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
-from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
+from stable_baselines3.common.preprocessing import get_action_dim, is_image_space, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
@@ -78,10 +80,169 @@ class StateFunction(BaseModel):
         return self.value_net(self.extract_features(obs, self.features_extractor))
 
 
+class EnsembleLinear(nn.Module):
+    """
+    ``n_members`` independent linear layers applied in one batched matrix product.
+
+    :param n_members: Number of members.
+    :param in_features: Input size of each member.
+    :param out_features: Output size of each member.
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int):
+        super().__init__()
+        # [n, in, out]: the transpose of nn.Linear's weight, as th.baddbmm takes it.
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(th.empty(n_members, 1, out_features))
+        # nn.Linear's initialisation, member by member: both uniform in +-1/sqrt(in_features).
+        bound = 1.0 / math.sqrt(in_features)
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, inputs: th.Tensor, frozen: bool = False) -> th.Tensor:
+        """
+        :param inputs: [n, B, in], or [B, in] given to every member.
+        :param frozen: Treat the weights as constants: gradients reach the inputs only.
+        :return: [n, B, out].
+        """
+        weight, bias = (self.weight.detach(), self.bias.detach()) if frozen else (self.weight, self.bias)
+        if inputs.dim() == 2:
+            inputs = inputs.expand(weight.shape[0], *inputs.shape)
+        return th.baddbmm(bias, inputs, weight)
+
+
+class EnsembleCritic(BaseModel):
+    """
+    ``n_critics`` Q networks Q_i(s, a) evaluated together: each layer is one batched matrix product
+    over all heads. Head i has the shape of SB3's ``ContinuousCritic.q_networks[i]``
+    (``create_mlp(features_dim + action_dim, 1, net_arch, activation_fn)``) and
+    :meth:`q_network_state_dict` gives its weights in that module's layout; a state dict of
+    that layout (``qf0.0.weight``, ...: SEMDICE models saved with SB3's critic) loads as well.
+
+    :param observation_space: Observation space.
+    :param action_space: Action space.
+    :param net_arch: Hidden layer sizes of each head.
+    :param features_extractor: Network that maps observations to features.
+    :param features_dim: Size of the features.
+    :param activation_fn: Activation after each hidden layer.
+    :param normalize_images: Whether to divide image observations by 255.
+    :param n_critics: Number of Q heads.
+    :param share_features_extractor: Whether the features extractor is the actor's: then no
+        gradient of the Q loss reaches it, as in SB3.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 2,
+        share_features_extractor: bool = True,
+    ):
+        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        self.net_arch = list(net_arch)
+        self.n_critics = n_critics
+        self.share_features_extractor = share_features_extractor
+        sizes = [features_dim + get_action_dim(self.action_space), *self.net_arch, 1]
+        self.layers = nn.ModuleList(EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:]))
+        self.activation = activation_fn()
+
+    def features(self, obs: PyTorchObs) -> th.Tensor:
+        """The features the heads read; a shared extractor is trained by the actor only."""
+        with th.set_grad_enabled(not self.share_features_extractor):
+            return self.extract_features(obs, self.features_extractor)
+
+    def q_values(self, features: th.Tensor, actions: th.Tensor, frozen: bool = False) -> th.Tensor:
+        """
+        :param features: The observations' features, [B, features_dim].
+        :param actions: [B, action_dim].
+        :param frozen: Treat the heads' weights as constants (the actor's loss differentiates
+            through them, not into them).
+        :return: Every head's Q(s, a), [n_critics, B, 1].
+        """
+        hidden = th.cat([features, actions], dim=1)
+        for layer in self.layers[:-1]:
+            hidden = self.activation(layer(hidden, frozen))
+        return self.layers[-1](hidden, frozen)
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """:return: Every head's Q(s, a), [n_critics, B, 1]."""
+        return self.q_values(self.features(obs), actions)
+
+    def q_network_state_dict(self, index: int) -> dict[str, th.Tensor]:
+        """Head ``index``'s weights as the state dict of SB3's ``ContinuousCritic.q_networks[index]``."""
+        state = {}
+        for position, layer in enumerate(self.layers):
+            # create_mlp puts an activation module between consecutive linear layers.
+            state[f"{2 * position}.weight"] = layer.weight[index].detach().t().clone()
+            state[f"{2 * position}.bias"] = layer.bias[index, 0].detach().clone()
+        return state
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        _stack_q_networks(state_dict, prefix, self.n_critics, len(self.layers))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+def _stack_q_networks(state_dict: dict[str, Any], prefix: str, n_critics: int, n_layers: int) -> None:
+    """Rewrite, in place, SB3 ``ContinuousCritic`` keys (``qf{i}.{2j}.weight``) as :class:`EnsembleCritic` keys."""
+    if f"{prefix}qf0.0.weight" not in state_dict:
+        return
+    for position in range(n_layers):
+        weights, biases = [], []
+        for index in range(n_critics):
+            weights.append(state_dict.pop(f"{prefix}qf{index}.{2 * position}.weight").t())
+            biases.append(state_dict.pop(f"{prefix}qf{index}.{2 * position}.bias").unsqueeze(0))
+        state_dict[f"{prefix}layers.{position}.weight"] = th.stack(weights)
+        state_dict[f"{prefix}layers.{position}.bias"] = th.stack(biases)
+
+
+def _sb3_critic_optimizer_state(
+    n_leading: int, n_critics: int, n_layers: int, optimizer: th.optim.Optimizer, state_dict: dict[str, Any]
+) -> dict[str, Any]:
+    """
+    An optimizer state dict saved for SB3 ``ContinuousCritic`` parameters (the extractor's
+    ``n_leading`` ones, then per head per layer a weight and a bias) mapped onto
+    :class:`EnsembleCritic`'s (the extractor's, then per layer a stacked weight and bias);
+    any other state dict is returned unchanged.
+    """
+    if len(state_dict["param_groups"]) != 1:
+        return state_dict
+    (group,) = state_dict["param_groups"]
+    ids, state = group["params"], state_dict["state"]
+    if len(ids) != n_leading + 2 * n_critics * n_layers:
+        return state_dict
+    # With one head both layouts list the same parameters; only SB3's weights are 2-d.
+    first = state.get(ids[n_leading], {})
+    if n_critics == 1 and not any(th.is_tensor(value) and value.dim() == 2 for value in first.values()):
+        return state_dict
+    new_state = {position: state[ids[position]] for position in range(n_leading) if ids[position] in state}
+    for position in range(n_layers):
+        for kind in (0, 1):  # weight, bias
+            members = [state.get(ids[n_leading + 2 * (index * n_layers + position) + kind]) for index in range(n_critics)]
+            if all(member is not None for member in members):
+                new_state[n_leading + 2 * position + kind] = {
+                    name: _stack_per_parameter([member[name] for member in members], is_weight=kind == 0)
+                    for name in members[0]
+                }
+    return {"state": new_state, "param_groups": [{**group, "params": list(range(n_leading + 2 * n_layers))}]}
+
+
+def _stack_per_parameter(values: list[Any], is_weight: bool) -> Any:
+    """One optimizer statistic of the heads' layers stacked as the ensemble's parameter; a scalar (Adam's step) is shared."""
+    if not th.is_tensor(values[0]) or values[0].dim() == 0:
+        return values[0]
+    return th.stack([value.t() if is_weight else value.unsqueeze(0) for value in values])
+
 class SEMDICEPolicy(SACPolicy):
     """
-    Policy class for SEMDICE: SB3's SAC actor and twin critic, plus the state functions
-    ``nu_net`` and ``mu_net`` optimised together by ``dual_optimizer``.
+    Policy class for SEMDICE: SB3's SAC actor, the Q networks as one :class:`EnsembleCritic`, plus
+    the state functions ``nu_net`` and ``mu_net`` optimised together by ``dual_optimizer``.
+    Adam, unless ``optimizer_kwargs`` choose otherwise, steps each network's tensors with torch's
+    ``foreach`` kernels (the numbers of its per-tensor loop).
 
     Takes every argument of :class:`stable_baselines3.sac.policies.SACPolicy`, and:
 
@@ -147,13 +308,19 @@ class SEMDICEPolicy(SACPolicy):
         self.dual_optimizer = self.optimizer_class(
             [*self.nu_net.parameters(), *self.mu_net.parameters()],
             lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
+            **self._optimizer_arguments(),
         )
         # The k-NN density is computed on the flat observation, independent of any learned features.
         self.observation_flattener = (
             FlattenDictExtractor(observation_space)
             if isinstance(observation_space, spaces.Dict)
             else FlattenExtractor(observation_space)
+        )
+        # Parameter-free flattening extractors all compute the flat observation: SEMDICE then
+        # computes it once per batch for the critic, nu and mu (the actor, SB3's, extracts its own).
+        self.shares_flat_features = all(
+            type(extractor) is type(self.observation_flattener) and not list(extractor.parameters())
+            for extractor in (self.critic.features_extractor, self.nu_net.features_extractor, self.mu_net.features_extractor)
         )
         self.distance_rms = RunningRMS()
         self.observation_std = RunningStd(self.observation_flattener.features_dim)
@@ -171,7 +338,7 @@ class SEMDICEPolicy(SACPolicy):
         self.actor.optimizer = self.optimizer_class(
             self.actor.parameters(),
             lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
+            **self._optimizer_arguments(),
         )
         if self.share_features_extractor:
             self.critic = self.make_critic(features_extractor=self.actor.features_extractor)
@@ -182,8 +349,23 @@ class SEMDICEPolicy(SACPolicy):
         self.critic.optimizer = self.optimizer_class(
             critic_parameters,
             lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
+            **self._optimizer_arguments(),
         )
+        # Models saved with SB3's ContinuousCritic hold its optimizer state: map it onto the heads.
+        n_layers = len(self.critic.layers)
+        self.critic.optimizer.register_load_state_dict_pre_hook(
+            partial(_sb3_critic_optimizer_state, len(critic_parameters) - 2 * n_layers, self.critic.n_critics, n_layers)
+        )
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        return EnsembleCritic(**critic_kwargs).to(self.device)
+
+    def _optimizer_arguments(self) -> dict[str, Any]:
+        """``optimizer_kwargs``, with Adam's foreach kernels unless they choose an implementation."""
+        if issubclass(self.optimizer_class, th.optim.Adam) and not {"foreach", "fused"} & self.optimizer_kwargs.keys():
+            return {"foreach": True, **self.optimizer_kwargs}
+        return self.optimizer_kwargs
 
     def make_state_function(self) -> StateFunction:
         """Build a fresh nu or mu network with its own features extractor."""

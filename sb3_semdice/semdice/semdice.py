@@ -21,7 +21,7 @@ from stable_baselines3.common import buffers as sb3_buffers
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor
 from torch.nn import functional as F
@@ -38,7 +38,7 @@ from sb3_semdice.common.density import (
 from sb3_semdice.common.divergences import get_f_divergence
 from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.semdice.dual import LogDensity, dual_terms
-from sb3_semdice.semdice.policies import MlpPolicy, MultiInputPolicy, SEMDICEPolicy, StateFunction
+from sb3_semdice.semdice.policies import EnsembleCritic, MlpPolicy, MultiInputPolicy, SEMDICEPolicy, StateFunction
 
 SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 
@@ -181,11 +181,6 @@ def _gradient_penalty(state_function: StateFunction, features: th.Tensor, thresh
     return F.relu(gradients.norm(dim=1) - threshold).pow(2).mean()
 
 
-def _set_requires_grad(modules: list[th.nn.Module], requires_grad: bool) -> None:
-    for module in modules:
-        module.requires_grad_(requires_grad)
-
-
 # SB3 >= 2.6 ships an n-step buffer; older versions have none to refuse.
 _N_STEP_BUFFERS = tuple(cls for cls in (getattr(sb3_buffers, "NStepReplayBuffer", None),) if cls is not None)
 
@@ -321,7 +316,7 @@ class SEMDICE(OffPolicyAlgorithm):
     }
     policy: SEMDICEPolicy
     actor: Actor
-    critic: ContinuousCritic
+    critic: EnsembleCritic
     nu_net: StateFunction
     mu_net: StateFunction
 
@@ -617,10 +612,12 @@ class SEMDICE(OffPolicyAlgorithm):
         """
         alpha, ent_coef = self._temperatures()
         obs = replay_data.observations
-        density = self._log_density(obs)
-        dual = self._dual_loss(replay_data, density, alpha)
-        q_loss = self._q_loss(replay_data, dual)
-        actor = self._actor_loss(obs, dual["nu"], alpha, ent_coef)
+        flat_obs = self.policy.flat_observations(obs)
+        density = self._log_density(obs, flat_obs)
+        dual = self._dual_loss(replay_data, density, alpha, flat_obs)
+        critic_features = self._critic_features(obs, flat_obs)
+        q_loss = self._q_loss(replay_data, dual, critic_features)
+        actor = self._actor_loss(obs, dual["nu"], alpha, ent_coef, critic_features)
         temperature_losses = self._temperature_losses(actor["log_prob"], dual["f_divergence"])
         losses = {"dual_loss": dual["dual_loss"], "q_loss": q_loss, "actor_loss": actor["actor_loss"], **temperature_losses}
         parts = {name: dual[name] for name in ("initial_state_term", "divergence_term", "log_partition_term")}
@@ -645,16 +642,24 @@ class SEMDICE(OffPolicyAlgorithm):
         ent_coef = self.log_ent_coef.detach().exp()[0] if self.log_ent_coef is not None else self.ent_coef_tensor
         return alpha, ent_coef
 
-    def _dual_loss(self, replay_data: Any, density: LogDensity, alpha: th.Tensor) -> dict[str, th.Tensor]:
-        """Steps 1-5: nu over the batch's states, next states (and first states) in one pass, mu, the dual."""
+    def _dual_loss(
+        self, replay_data: Any, density: LogDensity, alpha: th.Tensor, flat_obs: th.Tensor | None = None
+    ) -> dict[str, th.Tensor]:
+        """
+        Steps 1-5: nu over the batch's states, next states (and first states) in one pass, mu, the dual.
+
+        :param flat_obs: The batch's flat observations, when computed already.
+        """
         obs, next_obs = replay_data.observations, replay_data.next_observations
         batch_size = replay_data.actions.shape[0]
+        if flat_obs is None:
+            flat_obs = self.policy.flat_observations(obs)
         nu_inputs = [obs, next_obs] + ([replay_data.initial_observations] if self.initial_state == "p0" else [])
-        nu_values = self.nu_net(_concat_observations(*nu_inputs)).flatten()
+        nu_values = self._state_values(self.nu_net, nu_inputs, flat_obs)
         terms = dual_terms(
             nu=nu_values[:batch_size],
             next_nu=nu_values[batch_size : 2 * batch_size],
-            mu=self.mu_net(obs).flatten(),
+            mu=self._state_values(self.mu_net, [obs], flat_obs),
             not_done=1.0 - replay_data.dones.flatten(),
             log_density=density.log_density,
             alpha=alpha,
@@ -663,7 +668,7 @@ class SEMDICE(OffPolicyAlgorithm):
             initial_nu=nu_values[2 * batch_size :] if self.initial_state == "p0" else None,
         )
         if self.nu_grad_penalty > 0 or self.mu_grad_penalty > 0:
-            terms["dual_loss"] = terms["dual_loss"] + self._gradient_penalties(obs)
+            terms["dual_loss"] = terms["dual_loss"] + self._gradient_penalties(obs, flat_obs)
         with th.no_grad():
             log_w = self.divergence.log_relu_f_prime_inv(terms["e"] / alpha)
             w = self.divergence.ratio(terms["e"] / alpha)
@@ -677,22 +682,40 @@ class SEMDICE(OffPolicyAlgorithm):
             )
         return terms
 
-    def _q_loss(self, replay_data: Any, dual: dict[str, th.Tensor]) -> th.Tensor:
-        """Step 6: Q(s, a) regresses to mu(s) + gamma nu(s'), so that Q - nu extends e to unseen actions."""
-        q_target = (dual["mu"] + dual["discounted_next_nu"]).detach().unsqueeze(1)
-        q_values = self.critic(replay_data.observations, replay_data.actions)
-        return 0.5 * sum(F.mse_loss(q, q_target) for q in q_values)  # type: ignore[return-value]
+    def _state_values(self, state_function: th.nn.Module, observations: list[PyTorchObs], flat_obs: th.Tensor) -> th.Tensor:
+        """
+        A state function at the observations concatenated, shape [sum of their batch sizes], from the
+        batch's flat observations ``flat_obs`` (those of ``observations[0]``) when its extractor flattens.
+        """
+        if self.policy.shares_flat_features and isinstance(state_function, StateFunction):
+            features = th.cat([flat_obs, *(self.policy.flat_observations(obs) for obs in observations[1:])])
+            return state_function.value_net(features).flatten()
+        return state_function(_concat_observations(*observations)).flatten()
 
-    def _actor_loss(self, obs: PyTorchObs, nu: th.Tensor, alpha: th.Tensor, ent_coef: th.Tensor) -> dict[str, th.Tensor]:
+    def _critic_features(self, obs: PyTorchObs, flat_obs: th.Tensor) -> th.Tensor:
+        """What the Q heads read, for both of their passes: the flat observations when the critic's extractor flattens."""
+        return flat_obs if self.policy.shares_flat_features else self.critic.features(obs)
+
+    def _q_loss(self, replay_data: Any, dual: dict[str, th.Tensor], critic_features: th.Tensor) -> th.Tensor:
+        """
+        Step 6: Q(s, a) regresses to mu(s) + gamma nu(s'), so that Q - nu extends e to unseen actions;
+        the sum over heads of half their mean squared errors.
+        """
+        q_target = (dual["mu"] + dual["discounted_next_nu"]).detach().view(1, -1, 1)
+        q_values = self.critic.q_values(critic_features, replay_data.actions)
+        return 0.5 * (q_values - q_target).pow(2).mean(dim=(1, 2)).sum()
+
+    def _actor_loss(
+        self, obs: PyTorchObs, nu: th.Tensor, alpha: th.Tensor, ent_coef: th.Tensor, critic_features: th.Tensor
+    ) -> dict[str, th.Tensor]:
         """
         Step 7: the information projection of pi* ∝ pi_D w onto the actor,
         min E_pi[ent_coef log pi - log w(s, a)], whose ent_coef is 1 for a uniform behaviour policy.
-        The Q heads enter frozen: the actor's gradient flows through them, not into their weights.
+        The Q heads enter frozen: the actor's gradient flows through them, not into their weights
+        (nor into the critic's features extractor).
         """
         actions_pi, log_prob = self.actor.action_log_prob(obs)
-        _set_requires_grad(self.critic.q_networks, False)
-        q_pi = th.min(th.cat(self.critic(obs, actions_pi), dim=1), dim=1).values
-        _set_requires_grad(self.critic.q_networks, True)
+        q_pi = self.critic.q_values(critic_features.detach(), actions_pi, frozen=True).min(dim=0).values.flatten()
         log_w_pi = self.divergence.log_relu_f_prime_inv((q_pi - nu.detach()) / alpha)
         return {"actor_loss": (ent_coef * log_prob - log_w_pi).mean(), "log_prob": log_prob}
 
@@ -740,13 +763,16 @@ class SEMDICE(OffPolicyAlgorithm):
                 self.log_alpha.clamp_(min=math.log(self.min_alpha))
 
     @th.no_grad()
-    def _log_density(self, obs: PyTorchObs) -> LogDensity:
+    def _log_density(self, obs: PyTorchObs, flat_obs: th.Tensor | None = None) -> LogDensity:
         """
         The data's k-NN log-density at each batch state, estimated inside the batch with copies of a
         state excluded from its neighbours, in two forms (see :class:`LogDensity`); updates the
         running scales.
+
+        :param flat_obs: ``obs`` flattened, when computed already.
         """
-        flat_obs = self.policy.flat_observations(obs)
+        if flat_obs is None:
+            flat_obs = self.policy.flat_observations(obs)
         if self.knn_standardize:
             flat_obs = self.policy.observation_std.standardize(flat_obs)
         distances = knn_distances(flat_obs, self.knn_k, exclude_duplicates=True)
@@ -768,11 +794,15 @@ class SEMDICE(OffPolicyAlgorithm):
             fixed_units_log_density=fixed_units,
         )
 
-    def _gradient_penalties(self, obs: PyTorchObs) -> th.Tensor:
+    def _gradient_penalties(self, obs: PyTorchObs, flat_obs: th.Tensor) -> th.Tensor:
         penalty = th.zeros((), device=self.device)
         for weight, state_function in ((self.nu_grad_penalty, self.nu_net), (self.mu_grad_penalty, self.mu_net)):
             if weight > 0:
-                features = state_function.extract_features(obs, state_function.features_extractor)
+                features = (
+                    flat_obs
+                    if self.policy.shares_flat_features
+                    else state_function.extract_features(obs, state_function.features_extractor)
+                )
                 penalty = penalty + weight * _gradient_penalty(state_function, features, self.grad_penalty_threshold)
         return penalty
 

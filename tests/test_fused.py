@@ -1,0 +1,255 @@
+"""
+The fused Q ensemble (issue 16): SEMDICE's update gives the losses and gradients of SB3's separate
+ContinuousCritic heads, its heads map exactly onto SB3's, and models saved with SB3's critic load.
+"""
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.policies import ContinuousCritic
+from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+from torch.nn import functional as F
+
+from helpers import EpisodeMarkerEnv
+from sb3_semdice import SEMDICE
+from sb3_semdice.finetune import make_finetune_model
+from sb3_semdice.semdice.dual import dual_terms
+from sb3_semdice.semdice.policies import EnsembleCritic
+from sb3_semdice.semdice.semdice import _concat_observations, _gradient_penalty
+
+ARCH = dict(net_arch=[16, 16], state_net_arch=[16, 16])
+FAST = dict(learning_starts=40, batch_size=32, seed=0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+class LinearExtractor(BaseFeaturesExtractor):
+    """An extractor with weights of its own: every network then extracts its own features."""
+
+    def __init__(self, observation_space: spaces.Box):
+        super().__init__(observation_space, features_dim=5)
+        self.linear = nn.Linear(int(np.prod(observation_space.shape)), 5)
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return th.tanh(self.linear(observations))
+
+
+def _sb3_critic(model: SEMDICE) -> ContinuousCritic:
+    """SB3's critic of the model's shape, holding the ensemble's heads (and a copy of its extractor)."""
+    critic: EnsembleCritic = model.critic
+    sb3_critic = ContinuousCritic(
+        model.observation_space,
+        model.action_space,
+        critic.net_arch,
+        copy.deepcopy(critic.features_extractor),
+        critic.features_extractor.features_dim,
+        activation_fn=type(critic.activation),
+        n_critics=critic.n_critics,
+        share_features_extractor=critic.share_features_extractor,
+    )
+    for index, q_network in enumerate(sb3_critic.q_networks):
+        q_network.load_state_dict(critic.q_network_state_dict(index))
+    return sb3_critic
+
+
+def _reference_update(model: SEMDICE, critic: ContinuousCritic, replay_data) -> dict[str, th.Tensor]:
+    """The losses of one update as before the fusion: SB3's heads one by one, frozen for the actor by requires_grad."""
+    alpha, ent_coef = model._temperatures()
+    obs, next_obs = replay_data.observations, replay_data.next_observations
+    batch_size = replay_data.actions.shape[0]
+    density = model._log_density(obs)
+    p0 = model.initial_state == "p0"
+    nu_inputs = [obs, next_obs] + ([replay_data.initial_observations] if p0 else [])
+    nu_values = model.nu_net(_concat_observations(*nu_inputs)).flatten()
+    terms = dual_terms(
+        nu=nu_values[:batch_size],
+        next_nu=nu_values[batch_size : 2 * batch_size],
+        mu=model.mu_net(obs).flatten(),
+        not_done=1.0 - replay_data.dones.flatten(),
+        log_density=density.log_density,
+        alpha=alpha,
+        gamma=model.gamma,
+        divergence=model.divergence,
+        initial_nu=nu_values[2 * batch_size :] if p0 else None,
+    )
+    dual_loss = terms["dual_loss"]
+    for weight, state_function in ((model.nu_grad_penalty, model.nu_net), (model.mu_grad_penalty, model.mu_net)):
+        if weight > 0:
+            features = state_function.extract_features(obs, state_function.features_extractor)
+            dual_loss = dual_loss + weight * _gradient_penalty(state_function, features, model.grad_penalty_threshold)
+    q_target = (terms["mu"] + terms["discounted_next_nu"]).detach().unsqueeze(1)
+    q_loss = 0.5 * sum(F.mse_loss(q, q_target) for q in critic(obs, replay_data.actions))
+    actions_pi, log_prob = model.actor.action_log_prob(obs)
+    critic.requires_grad_(False)
+    q_pi = th.min(th.cat(critic(obs, actions_pi), dim=1), dim=1).values
+    critic.requires_grad_(True)
+    log_w_pi = model.divergence.log_relu_f_prime_inv((q_pi - terms["nu"].detach()) / alpha)
+    actor_loss = (ent_coef * log_prob - log_w_pi).mean()
+    return {"dual_loss": dual_loss, "q_loss": q_loss, "actor_loss": actor_loss}
+
+
+def _ensemble_gradients(critic: EnsembleCritic) -> dict[str, th.Tensor]:
+    """The ensemble's gradients under the names of SB3's critic parameters."""
+    gradients = {f"features_extractor.{name}": p.grad for name, p in critic.features_extractor.named_parameters()}
+    for position, layer in enumerate(critic.layers):
+        for index in range(critic.n_critics):
+            gradients[f"qf{index}.{2 * position}.weight"] = layer.weight.grad[index].t()
+            gradients[f"qf{index}.{2 * position}.bias"] = layer.bias.grad[index, 0]
+    return gradients
+
+
+CASES = {
+    "one head": dict(policy_kwargs=dict(n_critics=1)),
+    "twin heads": dict(),
+    "three heads, p0, penalties, auto temperatures": dict(
+        policy_kwargs=dict(n_critics=3),
+        initial_state="p0",
+        nu_grad_penalty=1.0,
+        mu_grad_penalty=0.5,
+        grad_penalty_threshold=0.01,
+        alpha="auto",
+        ent_coef="auto",
+    ),
+    "extractors with weights": dict(policy_kwargs=dict(features_extractor_class=LinearExtractor)),
+    "shared extractor with weights": dict(
+        policy_kwargs=dict(features_extractor_class=LinearExtractor, share_features_extractor=True)
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_update_gives_the_losses_and_gradients_of_separate_heads(case):
+    kwargs = copy.deepcopy(CASES[case])
+    policy_kwargs = {**ARCH, **kwargs.pop("policy_kwargs", {})}
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, **FAST, **kwargs)
+    model.learn(60)  # 20 updates: the weights are no longer at their initialisation
+    assert model.policy.shares_flat_features == ("extractor" not in case)
+    replay_data = model.replay_buffer.sample(32)
+    # The same model before the update (its running density scales included).
+    reference = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=copy.deepcopy(policy_kwargs), **FAST, **kwargs)
+    reference.policy.load_state_dict(model.policy.state_dict())
+    for name in ("log_alpha", "log_ent_coef"):
+        if getattr(model, name) is not None:
+            getattr(reference, name).data.copy_(getattr(model, name))
+    sb3_critic = _sb3_critic(reference)
+
+    th.manual_seed(1)
+    records = model._update(replay_data)
+    th.manual_seed(1)
+    expected = _reference_update(reference, sb3_critic, replay_data)
+
+    for name, loss in expected.items():
+        th.testing.assert_close(records[name], loss.detach(), rtol=1e-5, atol=1e-6)
+        loss.backward()
+    gradients = _ensemble_gradients(model.critic)
+    for name, parameter in sb3_critic.named_parameters():
+        if model.critic.share_features_extractor and name.startswith("features_extractor."):
+            continue  # the actor's extractor, compared with the actor's parameters below
+        th.testing.assert_close(gradients[name], parameter.grad, rtol=1e-4, atol=1e-6, msg=name)
+    for network in ("actor", "nu_net", "mu_net"):
+        fused = dict(getattr(model, network).named_parameters())
+        for name, parameter in getattr(reference, network).named_parameters():
+            if parameter.grad is not None:
+                th.testing.assert_close(fused[name].grad, parameter.grad, rtol=1e-4, atol=1e-6, msg=f"{network}.{name}")
+    # The check above can fail: the critic's weights moved, so its gradients are not all zero.
+    assert max(gradient.abs().max() for gradient in gradients.values() if gradient is not None) > 1e-4
+
+
+def test_heads_compute_sb3_critics_q_values():
+    model = SEMDICE("MultiInputPolicy", EpisodeMarkerEnv(dict_observations=True), policy_kwargs=ARCH, **FAST)
+    sb3_critic = _sb3_critic(model)
+    observations = {"marker": th.randn(7, 3), "scalar": th.randn(7, 1)}
+    actions = th.rand(7, 2) * 2 - 1
+    with th.no_grad():
+        fused = model.critic(observations, actions)
+        expected = sb3_critic(observations, actions)
+    assert fused.shape == (2, 7, 1)
+    for head, q_values in zip(fused, expected, strict=True):
+        th.testing.assert_close(head, q_values, rtol=1e-6, atol=1e-6)
+    assert not th.allclose(fused[0], fused[1])
+
+
+def _old_layout(state: dict[str, th.Tensor], prefix: str = "critic.") -> dict[str, th.Tensor]:
+    """A policy state dict as SEMDICE saved it with SB3's ContinuousCritic: ``critic.qf{i}.{2j}.weight`` [out, in]."""
+    old = {}
+    for key, value in state.items():
+        if not key.startswith(f"{prefix}layers."):
+            old[key] = value
+            continue
+        position, kind = key[len(f"{prefix}layers.") :].split(".")
+        for index, member in enumerate(value):
+            old[f"{prefix}qf{index}.{2 * int(position)}.{kind}"] = member.t().clone() if kind == "weight" else member[0].clone()
+    return old
+
+
+def _old_optimizer_layout(state_dict: dict, n_critics: int, n_layers: int) -> dict:
+    """A critic optimizer's state as SB3's ContinuousCritic parameters (per head per layer) had it."""
+    state = {}
+    for position in range(n_layers):
+        for kind in (0, 1):
+            for index in range(n_critics):
+                stats = state_dict["state"][2 * position + kind]
+                state[2 * (index * n_layers + position) + kind] = {
+                    name: value if value.dim() == 0 else (value[index].t() if kind == 0 else value[index, 0]).clone()
+                    for name, value in stats.items()
+                }
+    (group,) = state_dict["param_groups"]
+    return {"state": state, "param_groups": [{**group, "params": list(range(2 * n_critics * n_layers))}]}
+
+
+@pytest.mark.parametrize("n_critics", [1, 2])
+def test_model_saved_with_sb3_critic_loads(tmp_path, n_critics):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "n_critics": n_critics}, **FAST)
+    model.learn(50)
+    model.save(tmp_path / "new.zip")
+    data, params, variables = load_from_zip_file(tmp_path / "new.zip")
+    n_layers = len(model.critic.layers)
+    params["policy"] = _old_layout(params["policy"])
+    params["critic.optimizer"] = _old_optimizer_layout(params["critic.optimizer"], n_critics, n_layers)
+    assert "critic.qf0.0.weight" in params["policy"] and "critic.layers.0.weight" not in params["policy"]
+    save_to_zip_file(tmp_path / "old.zip", data=data, params=params, pytorch_variables=variables)
+
+    loaded = SEMDICE.load(tmp_path / "old.zip")
+
+    for key, value in model.policy.state_dict().items():
+        th.testing.assert_close(loaded.policy.state_dict()[key], value, atol=0, rtol=0, msg=key)
+    saved, converted = model.critic.optimizer.state_dict(), loaded.critic.optimizer.state_dict()
+    assert converted["param_groups"] == saved["param_groups"]
+    assert converted["state"].keys() == saved["state"].keys()
+    for index, stats in saved["state"].items():
+        for name, value in stats.items():
+            th.testing.assert_close(converted["state"][index][name], value, atol=0, rtol=0)
+    # A model saved after the change loads as it was.
+    assert SEMDICE.load(tmp_path / "new.zip").critic.optimizer.state_dict()["param_groups"] == saved["param_groups"]
+
+
+@pytest.mark.parametrize("n_critics", [1, 2])
+def test_copy_critic_hands_each_head_to_sac(n_critics):
+    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "n_critics": n_critics}, **FAST).learn(50)
+    model = make_finetune_model(SAC, "Pendulum-v1", semdice, copy_critic=True, warm_start=False, seed=1)
+    assert len(model.critic.q_networks) == n_critics
+    for index, q_network in enumerate(model.critic.q_networks):
+        source = semdice.critic.q_network_state_dict(index)
+        for key, value in q_network.state_dict().items():
+            if not key.startswith(f"{len(q_network) - 1}."):  # the output layer stays fresh
+                th.testing.assert_close(value, source[key], atol=0, rtol=0)
+
+
+def test_adam_steps_with_foreach_kernels_unless_told_otherwise():
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, **FAST)
+    for optimizer in (model.actor.optimizer, model.critic.optimizer, model.policy.dual_optimizer):
+        assert optimizer.defaults["foreach"] is True
+    chosen = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "optimizer_kwargs": {"foreach": False}}, **FAST)
+    assert chosen.critic.optimizer.defaults["foreach"] is False
