@@ -247,9 +247,9 @@ def test_copy_critic_hands_each_head_to_sac(n_critics):
                 th.testing.assert_close(value, source[key], atol=0, rtol=0)
 
 
-def test_adam_steps_with_foreach_kernels_unless_told_otherwise():
+def test_adam_steps_with_fused_kernels_unless_told_otherwise():
     model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, **FAST)
     for optimizer in (model.actor.optimizer, model.critic.optimizer, model.policy.dual_optimizer):
-        assert optimizer.defaults["foreach"] is True
+        assert optimizer.defaults["fused"] is True  # torch >= 2.4, as CI's
     chosen = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "optimizer_kwargs": {"foreach": False}}, **FAST)
-    assert chosen.critic.optimizer.defaults["foreach"] is False
+    assert chosen.critic.optimizer.defaults["foreach"] is False and not chosen.critic.optimizer.defaults["fused"]
