@@ -102,7 +102,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     # SEMDICE.
     parser.add_argument("--alpha", default="0.5", help="SEMDICE's alpha: a float or 'auto'")
     parser.add_argument("--semdice-knn-k", type=int, default=6, help="SEMDICE's in-batch k-NN density k")
-    parser.add_argument("--semdice-ent-coef", default="auto", help="SEMDICE's actor entropy coefficient: a float or 'auto'")
+    parser.add_argument(
+        "--semdice-ent-coef", default="1.0", help="SEMDICE's actor entropy coefficient: a float or 'auto' (default: the class default)"
+    )
     parser.add_argument("--initial-state", choices=("data", "p0"), default="data", help="SEMDICE's initial-state term")
     parser.add_argument(
         "--knn-standardize",
