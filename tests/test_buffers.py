@@ -14,11 +14,13 @@ from tests.helpers import EpisodeMarkerEnv
 pytestmark = pytest.mark.filterwarnings("ignore:total_timesteps=.*before any update")
 
 
-def _collect(env_kwargs, buffer_size=10_000, steps=300, **model_kwargs):
-    """Fill a SEMDICE model's buffer by SB3's own collection loop (no updates)."""
+def _collect(env_kwargs, buffer_size=10_000, steps=300, initial_state="p0", **model_kwargs):
+    """Fill a SEMDICE model's buffer by SB3's own collection loop (no updates); "p0" keeps the first observations."""
     env = DummyVecEnv([lambda kw=kw: EpisodeMarkerEnv(**kw) for kw in env_kwargs])
     policy = "MultiInputPolicy" if env_kwargs[0].get("dict_observations") else "MlpPolicy"
-    model = SEMDICE(policy, env, buffer_size=buffer_size, learning_starts=10**9, batch_size=16, seed=0, **model_kwargs)
+    model = SEMDICE(
+        policy, env, buffer_size=buffer_size, learning_starts=10**9, batch_size=16, seed=0, initial_state=initial_state, **model_kwargs
+    )
     model.learn(steps)
     return model
 
@@ -157,7 +159,7 @@ def test_episode_tables_forget_overwritten_episodes():
 
 
 def test_buffer_without_initial_observations_is_sb3s():
-    model = _collect([dict(env_id=0, episode_length=3)], steps=50, replay_buffer_kwargs=dict(store_initial_observations=False))
+    model = _collect([dict(env_id=0, episode_length=3)], steps=50, initial_state="data")
     buffer = model.replay_buffer
     assert buffer.sample(8).initial_observations is None
     sb3_buffer = ReplayBuffer(buffer.buffer_size, buffer.observation_space, buffer.action_space)
@@ -166,6 +168,8 @@ def test_buffer_without_initial_observations_is_sb3s():
         buffer.initial_observations(np.arange(3), np.zeros(3, dtype=int))
     with pytest.raises(TypeError, match="store_initial_observations must be a bool"):
         DICEReplayBuffer(10, buffer.observation_space, buffer.action_space, store_initial_observations="yes")
+    with pytest.raises(ValueError, match="do not pass store_initial_observations=False"):
+        SEMDICE("MlpPolicy", "Pendulum-v1", initial_state="p0", replay_buffer_kwargs=dict(store_initial_observations=False))
 
 
 @pytest.mark.parametrize("obs_size, action_size", [(24, 6), (78, 12)])  # walker, quadruped
