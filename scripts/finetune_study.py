@@ -176,7 +176,8 @@ def finetune(
     eval_env = make_vec_env(env_id, seed=seed + EVAL_SEED_OFFSET)
     kwargs = common_kwargs(args, args.finetune_steps, seed)
     if init == "semdice":
-        model = make_finetune_model("sac", env, pretrained_path(folder, domain, seed), **kwargs)
+        # The plain hand-off this study's cache fingerprints were made with; the warm start needs arms of its own.
+        model = make_finetune_model("sac", env, pretrained_path(folder, domain, seed), warm_start=False, **kwargs)
     else:
         model = SAC("MlpPolicy", env, policy_kwargs=network_kwargs(args), **kwargs)
 
