@@ -45,6 +45,7 @@ from stable_baselines3.sac.policies import Actor
 from torch import nn
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
+from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.common.buffers import DictDICEReplayBuffer
 from sb3_semdice.semdice import SEMDICE
 
@@ -335,11 +336,11 @@ class WarmStart:
                 raise ValueError(f"WarmStart {name} must be True or False, not {getattr(self, name)!r}.")
         for name in ("critic_warmup_steps", "anchor_steps", "actor_lr_ramp_steps"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            if not is_int(value) or value < 0:
                 raise ValueError(f"WarmStart {name} must be an int >= 0 (a number of updates), not {value!r}.")
         if self.anchor not in (*ANCHORS, None):
             raise ValueError(f"WarmStart anchor must be one of {', '.join(ANCHORS)} or None, not {self.anchor!r}.")
-        if not isinstance(self.anchor_weight, (int, float)) or not 0 <= self.anchor_weight < float("inf"):
+        if not is_real(self.anchor_weight) or not 0 <= self.anchor_weight < float("inf"):
             raise ValueError(f"WarmStart anchor_weight must be a finite number >= 0, not {self.anchor_weight!r}.")
         if self.anchor is not None and self.anchor_weight > 0 and self.anchor_steps == 0:
             raise ValueError("WarmStart anchor_steps must be > 0 with an anchor: the weight decays to 0 over them.")

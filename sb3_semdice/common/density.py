@@ -7,6 +7,7 @@ never materialises the B x B x dim difference tensor.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch as th
@@ -15,18 +16,22 @@ from torch import nn
 _MIN_RMS = 1e-8
 
 
+@functools.cache
+def _key_projection(dim: int, device: th.device) -> th.Tensor:
+    # Drawn once per (dim, device), from a fixed local generator: the global random streams stay untouched.
+    generator = th.Generator().manual_seed(0)
+    return th.randn(dim, generator=generator, dtype=th.float64).to(device)
+
+
 def row_keys(points: th.Tensor) -> th.Tensor:
     """
     One number per row that is equal for identical rows: a random projection in float64, which
-    for rows that differ coincides with probability 0. A fixed local generator keeps the global
-    random streams untouched.
+    for rows that differ coincides with probability 0.
 
     :param points: The points, shape [N, dim].
     :return: The keys, shape [N].
     """
-    generator = th.Generator().manual_seed(0)
-    projection = th.randn(points.shape[1], generator=generator, dtype=th.float64).to(points.device)
-    return points.to(th.float64) @ projection
+    return points.to(th.float64) @ _key_projection(points.shape[1], points.device)
 
 
 def knn_distances(
