@@ -300,17 +300,18 @@ def test_finetune_study_grid_on_ray(local_ray, tmp_path):
     study = _load_script("finetune_study")
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
     argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
-    argv += ["--eval-points", "1", "--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
+    argv += ["--eval-every", "200", "--eval-episodes", "walker=1", "--arms", "scratch", "plain", "--ablation-arms"]
+    argv += ["--device", "cpu", "--out", str(tmp_path / "study.json")]
     argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache"), "--workers", "2"]
 
     results = study.main(argv)
 
     (folder,) = (tmp_path / "cache").iterdir()
     # Pre-training ran first, on a worker; fine-tuning from it found its model.
-    assert set(load_json(folder / "runs.json")) == {"walker/pretrain/seed0", "walker/stand/scratch/seed0", "walker/stand/semdice/seed0"}
+    assert set(load_json(folder / "runs.json")) == {"walker/pretrain/seed0", "walker/stand/scratch/seed0", "walker/stand/plain/seed0"}
     assert study.pretrained_path(folder, "walker", 0).exists()
     assert json.loads((tmp_path / "study.json").read_text()) == json.loads(json.dumps(results))
-    assert {run["init"] for run in results["runs"]} == {"scratch", "semdice"}
+    assert {run["arm"] for run in results["runs"]} == {"scratch", "plain"}
     assert all(run["timesteps"] == [0, 200] for run in results["runs"])
 
 
@@ -323,9 +324,10 @@ def test_study_fine_tuning_fails_with_its_pretraining_and_the_rest_is_cached(tmp
     monkeypatch.setattr(study, "pretrain", pretraining_crashes)
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
     argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
-    argv += ["--eval-points", "1", "--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
+    argv += ["--eval-every", "200", "--eval-episodes", "walker=1", "--arms", "scratch", "plain", "--ablation-arms"]
+    argv += ["--device", "cpu", "--out", str(tmp_path / "study.json")]
     argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache")]
-    failed = "2 run\\(s\\) failed: pre-training SEMDICE on walker, seed 0, SAC from SEMDICE on walker stand, seed 0"
+    failed = "2 run\\(s\\) failed: pre-training SEMDICE on walker, seed 0, plain hand-off on walker stand, seed 0"
     with pytest.raises(SystemExit, match=failed):
         study.main(argv)
     (folder,) = (tmp_path / "cache").iterdir()

@@ -1,7 +1,5 @@
-"""SEMDICE -> SAC/TD3 hand-off: exact copies, clear refusals, training afterwards, the CLI and the study script."""
+"""SEMDICE -> SAC/TD3 hand-off: exact copies, clear refusals, training afterwards and the CLI."""
 
-import importlib.util
-import json
 import os
 import subprocess
 import sys
@@ -289,86 +287,6 @@ def test_cli_td3_explores_with_action_noise(semdice_zip, tmp_path, capsys):
     model = TD3.load(tmp_path / "final_model.zip")
     assert model.num_timesteps == 200 and model.actor.net_arch == SMALL_ARCH
     np.testing.assert_allclose(model.action_noise._sigma, [0.3])
-
-
-def _load_study():
-    spec = importlib.util.spec_from_file_location("finetune_study", ROOT / "scripts" / "finetune_study.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_study_runs_and_resumes(tmp_path, monkeypatch, capsys):
-    study = _load_study()
-    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
-    argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
-    argv += ["--eval-points", "1"]
-    argv += ["--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
-    argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache")]
-
-    results = study.main(argv)
-
-    written = json.loads((tmp_path / "study.json").read_text())
-    assert written == json.loads(json.dumps(results))
-    assert {(run["init"], run["seed"]) for run in written["runs"]} == {("scratch", 0), ("semdice", 0)}
-    for run in written["runs"]:
-        assert run["timesteps"] == [0, 200] and len(run["returns"]) == 2
-        assert run["final_return"] == run["returns"][-1] >= 0  # walker stand rewards lie in [0, 1]
-    assert written["config"]["pretrain_steps"] == 200 and written["config"]["tasks"] == ["walker/stand"]
-    assert (tmp_path / "study.png").stat().st_size > 10_000
-    table = capsys.readouterr().out
-    assert "| domain | task | SAC from scratch | SAC from SEMDICE | before fine-tuning: scratch / semdice |" in table
-    assert "| walker | stand |" in table and written["verdict"] in table
-    for init in ("scratch", "semdice"):
-        initial = next(run["returns"][0] for run in written["runs"] if run["init"] == init)
-        assert written["summary"][0][init]["initial"] == {"mean": initial, "std": 0.0}
-
-    # A second call finds every run in the cache and trains nothing.
-    def no_training(*args, **kwargs):
-        raise AssertionError("a cached run was redone")
-
-    monkeypatch.setattr(study, "pretrain", no_training)
-    monkeypatch.setattr(study, "finetune", no_training)
-    assert study.main(argv)["runs"] == results["runs"]
-
-
-def test_study_fine_tunes_models_from_the_pretraining_benchmark(tmp_path, monkeypatch):
-    study = _load_study()
-    models = tmp_path / "models"
-    models.mkdir()
-    pretrained = SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", learning_starts=100, batch_size=32,
-                         policy_kwargs=dict(net_arch=[16, 16], state_net_arch=[16, 16]), seed=0)  # fmt: skip
-    pretrained.learn(150).save(models / "walker_semdice_seed0.zip")
-    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrained-dir", str(models)]
-    argv += ["--finetune-steps", "150", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
-    argv += ["--eval-points", "1", "--eval-episodes", "1", "--device", "cpu", "--out", str(tmp_path / "study.json")]
-    argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache")]
-
-    with pytest.raises(SystemExit, match="pass --pretrain-steps 150"):
-        study.main(argv)
-
-    def no_pretraining(*args, **kwargs):
-        raise AssertionError("the study pre-trained although --pretrained-dir holds the model")
-
-    monkeypatch.setattr(study, "pretrain", no_pretraining)
-    results = study.main([*argv, "--pretrain-steps", "150"])
-    assert {run["init"] for run in results["runs"]} == {"scratch", "semdice"}
-    assert results["config"]["pretrained_dir"] == str(models.resolve())
-    with pytest.raises(SystemExit, match="has no walker_semdice_seed1.zip"):
-        study.main([*argv, "--pretrain-steps", "150", "--seeds", "1"])
-
-
-def test_study_verdict_counts_tasks_won_and_lost_beyond_the_seed_spread():
-    study = _load_study()
-
-    def row(scratch, semdice):
-        return {init: {"mean": mean, "std": std} for init, (mean, std) in {"scratch": scratch, "semdice": semdice}.items()}
-
-    summary = [row((10.0, 2.0), (20.0, 1.0)), row((10.0, 3.0), (9.0, 1.0)), row((30.0, 1.0), (20.0, 2.0))]
-    assert study.verdict(summary) == (
-        "SAC from SEMDICE ends ahead of SAC from scratch on 1 of 3 tasks "
-        "(by more than the larger seed std on 1; behind by more than it on 1)"
-    )
 
 
 def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_path):

@@ -1,0 +1,301 @@
+"""The fine-tuning study (issue 12): IQM and stratified bootstrap, arms and flags, goal checks, one tiny run."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_semdice import SEMDICE
+from sb3_semdice.common.aggregate import interquartile_mean, iqm_with_interval, stratified_resamples
+from sb3_semdice.finetune import WarmStart
+from sb3_semdice.grid import load_json
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_study():
+    spec = importlib.util.spec_from_file_location("finetune_study", ROOT / "scripts" / "finetune_study.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+study = _load_study()
+
+
+# The aggregates, against hand computations.
+
+
+def test_iqm_of_eight_scores_is_the_mean_of_the_middle_four():
+    # Sorted: 1 2 | 3 4 5 6 | 7 100: the outlier and the two lowest go.
+    assert interquartile_mean([7.0, 100.0, 3.0, 1.0, 6.0, 2.0, 5.0, 4.0]) == pytest.approx(4.5)
+    # A (tasks, seeds) array is pooled: the same eight scores.
+    assert interquartile_mean([[7.0, 100.0, 3.0, 1.0], [6.0, 2.0, 5.0, 4.0]]) == pytest.approx(4.5)
+
+
+def test_iqm_cuts_a_whole_number_of_scores_from_each_end_as_scipy_does():
+    # n = 6: int(6 / 4) = 1 from each end; sorted 0 1 | 2 3 10 | ... -> mean of 1 2 3 10.
+    assert interquartile_mean([10.0, 0.0, 3.0, 1.0, 2.0, 50.0]) == pytest.approx(4.0)
+    # n = 3: nothing is cut, the plain mean.
+    assert interquartile_mean([0.0, 1.0, 11.0]) == pytest.approx(4.0)
+    stats = pytest.importorskip("scipy.stats")
+    scores = np.random.default_rng(0).normal(size=(7, 5))
+    np.testing.assert_allclose(interquartile_mean(scores, axis=0), stats.trim_mean(scores, 0.25, axis=0))
+    assert interquartile_mean(scores) == pytest.approx(stats.trim_mean(scores, 0.25, axis=None))
+
+
+def test_iqm_refuses_no_scores():
+    with pytest.raises(ValueError, match="at least one score"):
+        interquartile_mean([])
+
+
+def test_bootstrap_of_identical_seeds_has_a_zero_width_interval():
+    # Pooled 5 5 5 7 7 7: cut one from each end, mean of 5 5 7 7; every resample is the same.
+    iqm, low, high = iqm_with_interval([[5.0, 5.0, 5.0], [7.0, 7.0, 7.0]])
+    assert iqm == low == high == pytest.approx(6.0)
+
+
+def test_bootstrap_interval_holds_the_iqm_is_reproducible_and_follows_its_seed():
+    scores = [[100.0, 300.0, 200.0], [10.0, 30.0, 20.0], [1.0, 50.0, 900.0]]
+    iqm, low, high = iqm_with_interval(scores)
+    assert iqm == pytest.approx(interquartile_mean(scores))
+    assert low < iqm < high
+    assert iqm_with_interval(scores) == (iqm, low, high)
+    assert iqm_with_interval(scores, seed=1)[1:] != (low, high)
+    narrower = iqm_with_interval(scores, confidence=0.5)
+    assert low < narrower[1] <= narrower[2] < high
+
+
+def test_stratified_resamples_never_mix_tasks_and_do_resample():
+    tasks = [np.array([0.0, 1.0, 2.0]), np.array([100.0, 101.0]), np.array([200.0, 201.0, 202.0, 203.0])]
+    resamples = stratified_resamples(tasks, 500, np.random.default_rng(0))
+    assert resamples.shape == (500, 9)
+    blocks = np.split(resamples, [3, 5], axis=1)
+    for block, scores in zip(blocks, tasks, strict=True):
+        assert np.isin(block, scores).all()
+    # With replacement: some resample repeats a seed of the first task.
+    assert any(len(set(row)) < 3 for row in blocks[0])
+
+
+def test_bootstrap_of_curves_gives_each_evaluation_its_iqm_and_interval():
+    # Two tasks, two seeds, three evaluations; the last evaluation's seeds agree.
+    curves = [np.array([[0.0, 10.0, 5.0], [0.0, 30.0, 5.0]]), np.array([[1.0, 1.0, 5.0], [1.0, 3.0, 5.0]])]
+    iqm, low, high = iqm_with_interval(curves)
+    # Pooled per evaluation: 0 0 1 1 -> 0.5; 1 3 10 30 -> 6.5; 5 5 5 5 -> 5.
+    np.testing.assert_allclose(iqm, [0.5, 6.5, 5.0])
+    assert low[2] == high[2] == 5.0 and low[1] < high[1]
+
+
+def test_bootstrap_refuses_bad_settings():
+    with pytest.raises(ValueError, match="n_resamples must be an int >= 1"):
+        iqm_with_interval([[1.0]], n_resamples=0)
+    with pytest.raises(ValueError, match="confidence must lie strictly between 0 and 1"):
+        iqm_with_interval([[1.0]], confidence=95)
+    with pytest.raises(ValueError, match="at least one seed"):
+        iqm_with_interval([[1.0], []])
+    with pytest.raises(ValueError, match="same shape after the seed axis"):
+        iqm_with_interval([np.zeros((2, 3)), np.zeros((2, 4))])
+
+
+# The arms and the flags.
+
+
+def test_each_ablation_arm_switches_one_element_of_the_default_warm_start():
+    default = WarmStart()
+    expected = {
+        "warm-policy-warmup": replace(default, policy_warmup=False),
+        "warm-critic-warmup": replace(default, critic_warmup_steps=0),
+        "warm-match-exploration": replace(default, match_exploration=False),
+        "warm-anchor": replace(default, anchor=None),
+        "warm+lr-ramp": replace(default, actor_lr_ramp_steps=2000),
+    }
+    assert study.ABLATION_ARMS == tuple(expected)
+    assert {arm: study.arm_warm_start(arm) for arm in study.ABLATION_ARMS} == expected
+    assert study.arm_warm_start("warm") == default
+    assert study.arm_warm_start("plain") is None and study.arm_warm_start("scratch") is None
+    assert study.arm_label("warm-anchor") == "warm start without anchor"
+    assert study.arm_label("warm+lr-ramp") == "warm start with lr ramp"
+
+
+def test_a_cached_run_made_with_another_warm_start_is_redone():
+    run = {"warm_start": study.recorded_warm_start("warm")}
+    assert study.is_done({"walker/stand/warm/seed0": run}, "walker", "stand", "warm", 0)
+    stale = {"warm_start": {**run["warm_start"], "critic_warmup_steps": 7}}
+    assert not study.is_done({"walker/stand/warm/seed0": stale}, "walker", "stand", "warm", 0)
+    assert not study.is_done({}, "walker", "stand", "warm", 0)
+    assert study.is_done({"walker/stand/plain/seed0": {"warm_start": None}}, "walker", "stand", "plain", 0)
+
+
+def test_eval_episodes_flag_overrides_the_per_domain_defaults():
+    assert study.parse_eval_episodes([]) == {"walker": 5, "quadruped": 10}
+    assert study.parse_eval_episodes(["quadruped=12", "jaco=2"]) == {"walker": 5, "quadruped": 12, "jaco": 2}
+
+
+@pytest.mark.parametrize(
+    ("items", "message"),
+    [
+        (["walker"], "not domain=episodes"),
+        (["cheetah=3"], "not domain=episodes"),
+        (["walker=0"], "an int >= 1, e.g. walker=5"),
+        (["walker=2.5"], "an int >= 1"),
+        (["walker=3", "walker=4"], "walker is given twice"),
+    ],
+)
+def test_eval_episodes_flag_refuses_bad_entries(items, message):
+    with pytest.raises(ValueError, match=message):
+        study.parse_eval_episodes(items)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--eval-episodes", "walker=x"], "an int >= 1"),
+        (["--domains", "jaco", "--ablation-arms"], "--eval-episodes has no entry for jaco: add e.g. jaco=10"),
+        (["--finetune-steps", "1000", "--eval-every", "300"], "--eval-every must divide --finetune-steps"),
+        (["--ablation-tasks", "walker/jump"], "'walker/jump' is not a domain/task id"),
+    ],
+)
+def test_study_flags_refuse_bad_input(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        study.parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_blocks_share_runs_and_the_ablation_block_keeps_warm_as_its_reference():
+    args = study.parse_args(["--domains", "walker", "--tasks", "stand", "run", "--seeds", "0", "1"])
+    blocks = study.study_blocks(args)
+    assert blocks["ablation"]["arms"] == ["warm", *study.ABLATION_ARMS]
+    assert blocks["ablation"]["tasks"] == [("walker", "stand"), ("walker", "walk")]
+    grid = study.grid_runs(blocks)
+    # Main: 3 arms x 2 tasks x 2 seeds; ablation: 6 arms x 2 tasks, less warm on walker stand seed 0 (in both).
+    assert len(grid) == len(set(grid)) == 12 + 12 - 1
+    assert "ablation" not in study.study_blocks(study.parse_args(["--ablation-arms"]))
+
+
+# The goal checks, on a hand-made main block.
+
+
+def _row(task, warm_curve, scratch_final):
+    domain, name = task.split("/")
+    warm = {"mean": warm_curve[-1], "initial": {"mean": warm_curve[0]}, "curve": warm_curve}
+    return {"domain": domain, "task": name, "warm": warm, "scratch": {"mean": scratch_final}}
+
+
+def test_goal_checks_count_the_tasks_run_and_compare_the_intervals():
+    main = {
+        "arms": ["scratch", "warm"],
+        "per_task": [
+            _row("walker/stand", [100.0, 95.0, 120.0], 110.0),  # no dip (0.95), pays
+            _row("walker/walk", [100.0, 80.0, 150.0], 160.0),  # dips to 0.8, behind scratch
+            _row("quadruped/run", [50.0, 40.0, 45.0], 10.0),  # ends below its step 0
+        ],
+        "aggregate": {
+            "warm": {"final": {"iqm": 100.0, "ci": [90.0, 110.0]}, "curve": {"timesteps": [0, 1000, 2000]}},
+            "scratch": {"final": {"iqm": 80.0, "ci": [70.0, 89.0]}},
+        },
+    }
+    checks = study.check_goals(main)
+    dip = checks["no_forgetting_dip"]
+    assert (dip["passed"], dip["of"], dip["met"]) == (1, 2, False)
+    assert dip["tasks"]["walker/walk"] == {"worst_ratio": pytest.approx(0.8), "at_step": 1000, "passed": False}
+    pays = checks["it_pays"]
+    assert (pays["passed"], pays["of"], pays["required"], pays["met"]) == (1, 3, 3, False)
+    assert checks["iqm_above_scratch"]["met"]
+    text = study.describe_checks(checks)
+    assert "1 of 2 tasks [missed]; worst ratio walker/stand 0.95 at step 1000, walker/walk 0.80 at step 1000" in text
+    assert "1 of 3 tasks (goal: 6 of 8, here 3 of 3) [missed]; not on walker/walk, quadruped/run" in text
+    assert "warm 100.0 [90.0, 110.0] vs scratch 80.0 [70.0, 89.0] [met]" in text
+
+    main["aggregate"]["scratch"]["final"]["ci"][1] = 95.0  # the intervals overlap
+    assert not study.check_goals(main)["iqm_above_scratch"]["met"]
+    main["arms"] = ["warm"]
+    assert study.check_goals(main)["it_pays"] is None and study.check_goals(main)["no_forgetting_dip"] is not None
+
+
+# One real, tiny study.
+
+PRETRAIN_STEPS = 150
+WIDTH = 32
+
+
+@pytest.fixture(scope="module")
+def pretrained_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    model = SEMDICE(
+        "MlpPolicy", "urlb/walker-pretrain-v0", learning_starts=100, batch_size=32, buffer_size=PRETRAIN_STEPS,
+        policy_kwargs=dict(net_arch=[WIDTH, WIDTH], state_net_arch=[WIDTH, WIDTH]), seed=0,
+    )  # fmt: skip
+    model.learn(PRETRAIN_STEPS).save(folder / "walker_semdice_seed0.zip")
+    return folder
+
+
+def _argv(tmp_path, pretrained_dir):
+    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrained-dir", str(pretrained_dir)]
+    argv += ["--pretrain-steps", str(PRETRAIN_STEPS), "--finetune-steps", "300", "--eval-every", "150"]
+    argv += ["--learning-starts", "100", "--eval-episodes", "walker=1", "--net-width", str(WIDTH), "--batch-size", "32"]
+    argv += ["--ablation-arms", "warm-anchor", "--ablation-tasks", "walker/stand", "--device", "cpu"]
+    argv += ["--out", str(tmp_path / "study.json"), "--figure", str(tmp_path / "study.png")]
+    return argv + ["--cache-dir", str(tmp_path / "cache")]
+
+
+def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monkeypatch, capsys):
+    argv = _argv(tmp_path, pretrained_dir)
+
+    def no_pretraining(*args, **kwargs):
+        raise AssertionError("the study pre-trained although --pretrained-dir holds the model")
+
+    monkeypatch.setattr(study, "pretrain", no_pretraining)
+    results = study.main(argv)
+
+    written = json.loads((tmp_path / "study.json").read_text())
+    assert written == json.loads(json.dumps(results))
+    assert sorted(run["arm"] for run in written["runs"]) == ["plain", "scratch", "warm", "warm-anchor"]
+    for run in written["runs"]:
+        assert run["timesteps"] == [0, 150, 300] and len(run["returns"]) == 3
+        assert run["final_return"] == run["returns"][-1] >= 0  # walker stand rewards lie in [0, 1]
+        assert run["warm_start"] == study.recorded_warm_start(run["arm"])
+    assert written["warm_starts"]["warm-anchor"]["anchor"] is None
+    assert written["config"]["eval_episodes"] == {"walker": 1, "quadruped": 10}
+    ablation = {"arms": ["warm", "warm-anchor"], "tasks": ["walker/stand"], "seeds": [0]}
+    assert written["config"]["blocks"]["ablation"] == ablation
+
+    main = written["blocks"]["main"]
+    warm = next(run for run in written["runs"] if run["arm"] == "warm")
+    # One task, one seed: the IQM is that run's return, every resample alike.
+    assert main["aggregate"]["warm"]["final"] == {"iqm": warm["final_return"], "ci": [warm["final_return"]] * 2}
+    assert main["aggregate"]["warm"]["curve"]["iqm"] == warm["returns"]
+    assert main["per_task"][0]["warm"]["initial"] == {"mean": warm["returns"][0], "std": 0.0}
+    assert written["checks"]["no_forgetting_dip"]["of"] == 1 and written["checks"]["it_pays"]["of"] == 1
+    assert (tmp_path / "study.png").stat().st_size > 10_000
+
+    out = capsys.readouterr().out
+    assert "| domain | task | SAC from scratch | plain hand-off | warm start | step 0: scratch / plain / warm |" in out
+    assert "| IQM [95 % CI] | 1 tasks x 1 seeds |" in out and "warm start without anchor" in out
+    assert "- no forgetting dip (every evaluation >= 0.9 x step 0): " in out and "- it pays (" in out
+
+    # A second call finds every run in the cache and trains nothing.
+    def no_training(*args, **kwargs):
+        raise AssertionError("a cached run was redone")
+
+    monkeypatch.setattr(study, "finetune", no_training)
+    assert study.main(argv)["runs"] == results["runs"]
+    (folder,) = (tmp_path / "cache").iterdir()
+    assert len(load_json(folder / "runs.json")) == 4
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (["--pretrain-steps", "100"], f"pass --pretrain-steps {PRETRAIN_STEPS}"),
+        (["--net-width", "16"], "hidden layers [32, 32], not --net-width 16's [16, 16]"),
+        (["--seeds", "1", "--ablation-arms"], "has no walker_semdice_seed1.zip"),
+    ],
+)
+def test_study_checks_the_models_of_the_pretraining_benchmark(tmp_path, pretrained_dir, change, message):
+    with pytest.raises(SystemExit, match=message.replace("[", r"\[").replace("]", r"\]")):
+        study.main([*_argv(tmp_path, pretrained_dir), *change])
