@@ -2,9 +2,12 @@
 #   semdice-zoo train --algo semdice --env urlb/walker-pretrain-v0
 # SEMDICE never reads the reward: `--eval-freq` and `-optimize` measure the state entropy of the policy.
 
-# URLB, state-based: the settings of the paper's code (Lee, Sun & Abbeel, ICLR 2025): lr 1e-4,
-# batch 1024, hidden 256 (actor, twin Q, nu/mu), alpha 0.5, soft chi^2, gamma 0.99, one update every
-# 2 env steps, 5 000 random warm-up steps, 2 M pre-training steps, a fixed actor std of 0.2.
+# URLB, state-based: one configuration for walker, quadruped and jaco. Its estimator and actor settings are SEMDICE's
+# class defaults (ent_coef auto, a fixed actor std of 1.0 via actor_std "auto", knn_standardize, k = 6, twin Q,
+# alpha 0.5, soft chi^2), chosen by scripts/tune_semdice.py on tuning seeds 100-102 (README, "How the defaults were
+# chosen"). Only the budget differs from the class defaults, and on purpose: it is the paper's GPU budget (2 M steps,
+# batch 1024, lr 1e-4, one update every 2 env steps, 5 000 random warm-up steps), where the tuning ran at CPU scale
+# (batch 256, lr 3e-4). The authors' fixed std of 0.2 scored lowest of every tuning arm on every domain.
 urlb/walker-pretrain-v0: &urlb-pretrain
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
@@ -12,12 +15,9 @@ urlb/walker-pretrain-v0: &urlb-pretrain
   buffer_size: 1000000
   learning_starts: 5000
   batch_size: 1024
-  gamma: 0.99
   train_freq: 2
   gradient_steps: 1
-  alpha: 0.5
-  f_divergence: 'soft_chisq'
-  policy_kwargs: "dict(net_arch=[256, 256], state_net_arch=[256, 256], actor_std=0.2)"
+  policy_kwargs: "dict(net_arch=[256, 256], state_net_arch=[256, 256])"
 
 urlb/quadruped-pretrain-v0:
   <<: *urlb-pretrain

@@ -112,7 +112,6 @@ def finetune_kwargs(algo: str | type[SAC] | type[TD3], pretrained: SEMDICE | str
         "features_extractor_class": policy.features_extractor_class,
         "features_extractor_kwargs": policy.features_extractor_kwargs,
         "normalize_images": policy.normalize_images,
-        "n_critics": policy.critic_kwargs["n_critics"],
     }
     kwargs: dict[str, Any] = {"policy": "MlpPolicy", "policy_kwargs": policy_kwargs}
     if isinstance(semdice.observation_space, spaces.Dict):
@@ -179,7 +178,10 @@ def init_from_semdice(
     :param pretrained: a SEMDICE instance or the path of its zip
     :param copy_critic: also copy the hidden layers of SEMDICE's Q networks into the model's
         (URLB's ``init_critic``). Their output layers stay fresh: SEMDICE's Q estimates
-        mu(s) + gamma nu(s'), which says nothing of the task's return. The critic target is synced.
+        mu(s) + gamma nu(s'), which says nothing of the task's return. The model keeps its own number of
+        Q networks (SAC's and TD3's twin minimum guards their bootstrapped targets, which SEMDICE's Q has
+        not): its head i gets SEMDICE's head ``i % n_critics``, so one SEMDICE head fills both. The critic
+        target is synced.
     :return: the model
     :raises ValueError: when the spaces or the architectures differ, naming the difference and the fix
     """
@@ -211,9 +213,9 @@ def _copy_critic_hidden_layers(model: SAC | TD3, semdice: SEMDICE) -> None:
     # A features extractor shared with the actor already holds the actor's copy.
     if model.critic.features_extractor is not model.actor.features_extractor:
         model.critic.features_extractor.load_state_dict(semdice.critic.features_extractor.state_dict())
-    # SEMDICE's Q head i, in the layout of SB3's q_networks[i], with the model's own output layer.
+    # SEMDICE's Q head i (cyclically), in the layout of SB3's q_networks[i], with the model's own output layer.
     for index, target_q in enumerate(model.critic.q_networks):
-        state = semdice.critic.q_network_state_dict(index)
+        state = semdice.critic.q_network_state_dict(index % semdice.critic.n_critics)
         state.update({f"{len(target_q) - 1}.{key}": value for key, value in target_q[-1].state_dict().items()})
         target_q.load_state_dict(state)
     model.critic_target.load_state_dict(model.critic.state_dict())
@@ -274,7 +276,6 @@ def _settings(policy: BasePolicy, copy_critic: bool) -> dict[str, Any]:
     }
     if copy_critic:
         settings["net_arch"] = {"pi": actor_kwargs["net_arch"], "qf": critic_kwargs["net_arch"]}
-        settings["n_critics"] = critic_kwargs["n_critics"]
     # SAC's stochastic head; TD3's actor has none.
     if "use_sde" in actor_kwargs:
         settings["use_sde"] = actor_kwargs["use_sde"]

@@ -26,7 +26,8 @@ Outputs:
                                "entropy": [[seed values] per step],  # entropy[i][j]: step i, seed j
                                "final_entropy": [per seed],          # = entropy[-1]
                                "seeds": [...],
-                               "steps_per_second": [per seed]}}}     # env steps/s while learning, evals excluded
+                               "steps_per_second": [per seed],      # env steps/s while learning, evals excluded
+                               "steps_to_apt_final": int or null}}} # first step whose mean reaches APT's final mean
 
 * ``--plot`` (``benchmarks/urlb_pretrain.png``): entropy curves, mean +/- std over seeds, one panel per domain;
 * a markdown table of the final entropy (mean +/- std over seeds) on stdout.
@@ -43,6 +44,7 @@ from __future__ import annotations
 import argparse
 import copy
 import hashlib
+import inspect
 import json
 import numbers
 import os
@@ -50,7 +52,7 @@ import sys
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
@@ -65,6 +67,7 @@ from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.baselines import APT  # noqa: E402
 from sb3_semdice.envs import urlb_env_id  # noqa: E402
 from sb3_semdice.evaluation import state_entropy  # noqa: E402
+from sb3_semdice.semdice.policies import SEMDICEPolicy  # noqa: E402
 from sb3_semdice.grid import (  # noqa: E402
     GridRun,
     check_backend,
@@ -76,7 +79,6 @@ from sb3_semdice.grid import (  # noqa: E402
 )
 
 DOMAINS = ("walker", "quadruped", "jaco")
-DEFAULT_DOMAINS = ["walker", "quadruped"]
 METHODS = ("semdice", "apt", "random")
 ROOT = Path(__file__).resolve().parents[1]
 # Evaluation rollouts use a seed apart from the training seed.
@@ -87,36 +89,27 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--steps", type=int, default=50_000, help="env-step budget of each run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=DEFAULT_DOMAINS)
+    parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--eval-points", type=int, default=10, help="evaluations after step 0 (every budget/eval-points steps)")
     parser.add_argument("--n-states", type=int, default=10_000, help="states per entropy evaluation")
     parser.add_argument("--entropy-k", type=int, default=12, help="neighbour of the entropy estimator")
-    # Shared by SEMDICE and APT.
-    parser.add_argument("--net-arch", type=int, nargs="+", default=[256, 256], help="hidden sizes of every network")
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--learning-rate", type=float, default=3e-4)
+    # The budget, the same for SEMDICE and APT.
     parser.add_argument("--learning-starts", type=int, default=5000, help="uniform random warm-up steps")
     parser.add_argument("--train-freq", type=int, default=2, help="env steps per gradient update")
-    parser.add_argument("--gamma", type=float, default=0.99)
-    # SEMDICE.
-    parser.add_argument("--alpha", default="0.5", help="SEMDICE's alpha: a float or 'auto'")
-    parser.add_argument("--semdice-knn-k", type=int, default=6, help="SEMDICE's in-batch k-NN density k")
+    # SEMDICE: its class defaults, unless told otherwise.
     parser.add_argument(
-        "--semdice-ent-coef", default="1.0", help="SEMDICE's actor entropy coefficient: a float or 'auto' (default: the class default)"
+        "--semdice-kwargs",
+        type=json.loads,
+        default={},
+        help="SEMDICE keywords that replace its class defaults, as JSON (e.g. '{\"ent_coef\": 1.0}')",
     )
-    parser.add_argument("--initial-state", choices=("data", "p0"), default="data", help="SEMDICE's initial-state term")
-    parser.add_argument(
-        "--knn-standardize",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="SEMDICE's k-NN density on per-dimension standardised observations",
-    )
-    parser.add_argument(
-        "--semdice-actor-std", type=float, default=None, help="SEMDICE's fixed actor std (default: learned, as SAC's)"
-    )
-    parser.add_argument("--semdice-kwargs", type=json.loads, default={}, help="further SEMDICE keywords, as JSON")
-    # APT.
+    # APT: SAC's settings, given explicitly so that its runs are cached under them. SEMDICE's class defaults are the
+    # same (checked below), so the two methods learn with equal networks, batches and learning rates.
+    parser.add_argument("--net-arch", type=int, nargs="+", default=[256, 256], help="APT's hidden sizes")
+    parser.add_argument("--batch-size", type=int, default=256, help="APT's batch size")
+    parser.add_argument("--learning-rate", type=float, default=3e-4, help="APT's learning rate")
+    parser.add_argument("--gamma", type=float, default=0.99, help="APT's discount")
     parser.add_argument("--apt-knn-k", type=int, default=12, help="APT's k nearest neighbours")
     parser.add_argument("--apt-kwargs", type=json.loads, default={}, help="further APT / SAC keywords, as JSON")
     # Running.
@@ -142,7 +135,54 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--workers / --ray-address: {error}")
     if args.eval_points < 1 or args.steps % args.eval_points:
         parser.error(f"--steps ({args.steps}) must be a positive multiple of --eval-points ({args.eval_points}).")
+    if not isinstance(args.semdice_kwargs, dict):
+        parser.error(f"--semdice-kwargs must be a JSON object of SEMDICE keywords, got {args.semdice_kwargs!r}.")
+    if "semdice" in args.methods and "apt" in args.methods:
+        for problem in unmatched_settings(args):
+            parser.error(f"{problem}: pass the same value to both (--semdice-kwargs and the APT flag), or the comparison is unfair.")
     return args
+
+
+def class_defaults(cls: type) -> dict[str, Any]:
+    """:return: the keyword defaults of ``cls``'s constructor, JSON-able (a class by its name)"""
+    return {
+        name: parameter.default if isinstance(parameter.default, (str, int, float, bool, type(None))) else repr(parameter.default)
+        for name, parameter in inspect.signature(cls.__init__).parameters.items()
+        if parameter.default is not inspect.Parameter.empty
+    }
+
+
+def semdice_defaults(kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """
+    SEMDICE's and its policy's defaults, except those ``kwargs`` replace: part of each SEMDICE run's configuration,
+    so that a cached run is not reused once a default it ran with changes.
+
+    :param kwargs: SEMDICE's keywords (with ``policy_kwargs``)
+    """
+    kwargs = kwargs or {}
+    defaults = {"SEMDICE": class_defaults(SEMDICE), "SEMDICEPolicy": class_defaults(SEMDICEPolicy)}
+    for cls, given in (("SEMDICE", kwargs), ("SEMDICEPolicy", kwargs.get("policy_kwargs", {}))):
+        defaults[cls] = {name: value for name, value in defaults[cls].items() if name not in given}
+    return defaults
+
+
+def unmatched_settings(args: argparse.Namespace) -> list[str]:
+    """:return: each network or optimisation setting in which SEMDICE (class defaults + ``--semdice-kwargs``) and APT differ"""
+    defaults = semdice_defaults()
+    semdice, policy = defaults["SEMDICE"], defaults["SEMDICEPolicy"]
+    semdice.update(args.semdice_kwargs)
+    policy.update(args.semdice_kwargs.get("policy_kwargs", {}))
+    # SB3's default net_arch for SAC-style actors and critics, and SEMDICE's for nu and mu.
+    arch = [256, 256] if policy["net_arch"] is None else policy["net_arch"]
+    state_arch = [256, 256] if policy["state_net_arch"] is None else policy["state_net_arch"]
+    pairs = {
+        "batch_size": (semdice["batch_size"], args.batch_size),
+        "learning_rate": (semdice["learning_rate"], args.learning_rate),
+        "gamma": (semdice["gamma"], args.gamma),
+        "net_arch": (list(arch), args.net_arch),
+        "state_net_arch": (list(state_arch), args.net_arch),
+    }
+    return [f"SEMDICE's {name} is {mine!r}, APT's {theirs!r}" for name, (mine, theirs) in pairs.items() if mine != theirs]
 
 
 def shared_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -169,22 +209,9 @@ def method_config(args: argparse.Namespace, method: str) -> dict[str, Any]:
         "gamma": args.gamma,
     }
     if method == "semdice":
-        alpha = args.alpha if args.alpha.startswith("auto") else float(args.alpha)
-        ent_coef = args.semdice_ent_coef if args.semdice_ent_coef.startswith("auto") else float(args.semdice_ent_coef)
-        kwargs = {
-            **common,
-            "alpha": alpha,
-            "knn_k": args.semdice_knn_k,
-            "ent_coef": ent_coef,
-            "initial_state": args.initial_state,
-            "knn_standardize": args.knn_standardize,
-            "policy_kwargs": {
-                "net_arch": args.net_arch,
-                "state_net_arch": args.net_arch,
-                **({} if args.semdice_actor_std is None else {"actor_std": args.semdice_actor_std}),
-            },
-            **args.semdice_kwargs,
-        }
+        # Only the budget: everything else is SEMDICE's class defaults, or what --semdice-kwargs replaces.
+        budget = ("buffer_size", "learning_starts", "train_freq", "gradient_steps")
+        kwargs = {**{key: common[key] for key in budget}, **args.semdice_kwargs}
     else:
         kwargs = {**common, "knn_k": args.apt_knn_k, "policy_kwargs": {"net_arch": args.net_arch}, **args.apt_kwargs}
     return kwargs
@@ -333,51 +360,97 @@ def plot(result: dict[str, Any], domains: list[str], path: Path) -> None:
     plt.close(fig)
 
 
+def steps_to_reach(data: dict[str, Any], target: float) -> int | None:
+    """:return: the first evaluation step at which the mean entropy over seeds reaches ``target`` (None: never)"""
+    means = np.mean(data["entropy"], axis=1)
+    reached = np.flatnonzero(means >= target)
+    return int(data["steps"][reached[0]]) if reached.size else None
+
+
+def add_steps_to_reach_apt(result: dict[str, Any], domains: list[str]) -> None:
+    """Record, for each method, the steps it needs to reach APT's final mean entropy (where APT ran)."""
+    for domain in domains:
+        if "apt" not in result[domain]:
+            continue
+        target = float(np.mean(result[domain]["apt"]["final_entropy"]))
+        for data in result[domain].values():
+            data["steps_to_apt_final"] = steps_to_reach(data, target)
+
+
 def markdown_table(result: dict[str, Any], domains: list[str], methods: list[str]) -> str:
-    lines = ["| domain | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    with_apt = all("apt" in result[domain] for domain in domains)
+    header = " | ".join(methods) + (" | steps to reach APT's final: " + " / ".join(methods) if with_apt else "")
+    lines = [f"| domain | {header} |", "|---|" + "---|" * (len(methods) + with_apt)]
     for domain in domains:
         cells = []
         for method in methods:
             final = np.array(result[domain][method]["final_entropy"])
             cells.append(f"{final.mean():.2f} ± {final.std():.2f}")
+        if with_apt:
+            reach = [result[domain][method]["steps_to_apt_final"] for method in methods]
+            cells.append(" / ".join("never" if steps is None else f"{steps:,}" for steps in reach))
         lines.append(f"| {domain} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+class PlannedRun(NamedTuple):
+    domain: str
+    method: str
+    seed: int
+    config: dict[str, Any]
+    key: str
+
+
+def plan_runs(args: argparse.Namespace) -> list[PlannedRun]:
+    """:return: every (domain, method, seed) run the flags ask for, with its configuration and cache key"""
+    plan = []
+    for domain in args.domains:
+        for method in args.methods:
+            config = {**shared_config(args), "model": method_config(args, method)}
+            if method == "semdice":
+                config["class_defaults"] = semdice_defaults(config["model"])
+            for seed in args.seeds:
+                plan.append(PlannedRun(domain, method, seed, config, run_key(domain, method, seed, config)))
+    return plan
+
+
+def grid_runs(plan: list[PlannedRun], args: argparse.Namespace) -> list[GridRun]:
+    """:return: the planned runs that must be done (see :func:`needs_run`), as grid tasks"""
+    cache = load_json(args.cache)
+    return [
+        GridRun(run.key, f"{run.domain}/{run.method}/seed{run.seed}", run_one, (run.domain, run.method, run.seed, args, run.config), args.steps)
+        for run in plan
+        if needs_run(args, cache, run.key, run.domain, run.method, run.seed)
+    ]
+
+
+def collect(plan: list[PlannedRun], args: argparse.Namespace) -> dict[str, Any]:
+    """:return: the planned runs' results from the cache, in the output schema (:func:`aggregate`)"""
+    # Re-read: the grid merged its runs in, beside those of any other process sharing this cache.
+    cache = load_json(args.cache)
+    runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = {}
+    for run in plan:
+        runs.setdefault((run.domain, run.method), []).append((run.seed, cache[run.key]))
+    return aggregate(runs, args)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     if args.threads is not None:
         th.set_num_threads(args.threads)
-    cache = load_json(args.cache)
     if args.save_models is not None:
         # Absolute: Ray workers need not share this process's working directory.
         args.save_models = args.save_models.resolve()
         args.save_models.mkdir(parents=True, exist_ok=True)
-    plan = []
-    for domain in args.domains:
-        for method in args.methods:
-            config = {**shared_config(args), "model": method_config(args, method)}
-            for seed in args.seeds:
-                key = run_key(domain, method, seed, config)
-                plan.append((domain, method, seed, config, key, needs_run(args, cache, key, domain, method, seed)))
-
-    todo = [
-        GridRun(key, f"{domain}/{method}/seed{seed}", run_one, (domain, method, seed, args, config), args.steps)
-        for domain, method, seed, config, key, needed in plan
-        if needed
-    ]
+    plan = plan_runs(args)
+    todo = grid_runs(plan, args)
     print(f"{len(plan)} runs, {len(plan) - len(todo)} cached in {args.cache}, {len(todo)} to run.")
     with tqdm(total=args.steps * len(todo), unit="step", disable=args.no_progress, file=sys.stdout) as progress:
         failed = run_grid(todo, args.cache, progress, workers=args.workers, ray_address=args.ray_address)
     if failed:
         raise SystemExit(failure_message(failed))
-    # Re-read: the grid merged its runs in, beside those of any other process sharing this cache.
-    cache = load_json(args.cache)
-
-    runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = {}
-    for domain, method, seed, _, key, _ in plan:
-        runs.setdefault((domain, method), []).append((seed, cache[key]))
-    result = aggregate(runs, args)
+    result = collect(plan, args)
+    add_steps_to_reach_apt(result, args.domains)
     save_json(args.output, result)
     plot(result, args.domains, args.plot)
     print(f"\nFinal state entropy (nats, scaled units), mean ± std over seeds {args.seeds}, {args.steps} steps:\n")

@@ -2,6 +2,7 @@
 random policy, and the URLB benchmark script end to end at a tiny size."""
 
 import importlib.util
+import inspect
 import json
 import math
 from pathlib import Path
@@ -16,6 +17,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
 
+from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
 
 TINY = {"learning_starts": 100, "batch_size": 32, "knn_k": 4, "policy_kwargs": {"net_arch": [16, 16]}}
@@ -151,13 +153,26 @@ def _load_benchmark_script():
     return module
 
 
+# SEMDICE's networks at the size the test gives APT with --net-arch.
+SMALL_SEMDICE = {"net_arch": [16, 16], "state_net_arch": [16, 16]}
+
+
+def test_benchmark_script_refuses_unequal_networks(capsys):
+    benchmark = _load_benchmark_script()
+    with pytest.raises(SystemExit):
+        benchmark.parse_args(["--net-arch", "16", "16"])
+    assert "SEMDICE's net_arch is [256, 256], APT's [16, 16]" in capsys.readouterr().err
+    # SEMDICE alone has no one to be unequal to.
+    assert benchmark.parse_args(["--net-arch", "16", "16", "--methods", "semdice", "random"]).net_arch == [16, 16]
+
+
 def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     benchmark = _load_benchmark_script()
     output, plot, cache = tmp_path / "out.json", tmp_path / "out.png", tmp_path / "runs.json"
     argv = [
         "--steps", "300", "--eval-points", "1", "--seeds", "0", "--domains", "walker",
         "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
-        "--semdice-knn-k", "3", "--apt-knn-k", "3",
+        "--semdice-kwargs", json.dumps({"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}), "--apt-knn-k", "3",
         "--output", str(output), "--plot", str(plot), "--cache", str(cache), "--no-progress",
     ]  # fmt: skip
     benchmark.main([*argv, "--save-models", str(tmp_path / "models")])
@@ -177,11 +192,16 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     runs = json.loads(cache.read_text())
     assert len(runs) == 3
     configs = [run["config"]["model"] for key, run in runs.items() if "random" not in key]
-    for shared in ("batch_size", "learning_rate", "learning_starts", "train_freq", "buffer_size"):
-        assert configs[0][shared] == configs[1][shared]
-    assert configs[0]["policy_kwargs"]["net_arch"] == configs[1]["policy_kwargs"]["net_arch"] == [16, 16]
+    semdice, apt = (next(run["config"] for key, run in runs.items() if f"/{method}/" in key) for method in ("semdice", "apt"))
+    # SEMDICE gets the budget and what --semdice-kwargs replaces, nothing else: its class defaults do the rest.
+    assert set(semdice["model"]) == {"buffer_size", "learning_starts", "train_freq", "gradient_steps", "knn_k", "batch_size", "policy_kwargs"}
+    for shared in ("learning_starts", "train_freq", "buffer_size", "batch_size"):
+        assert semdice["model"][shared] == apt["model"][shared]
+    assert semdice["model"]["policy_kwargs"]["net_arch"] == apt["model"]["policy_kwargs"]["net_arch"] == [16, 16]
+    # The class defaults are part of the configuration, so that changing them does not reuse a cached run.
+    assert semdice["class_defaults"]["SEMDICE"]["ent_coef"] == inspect.signature(SEMDICE).parameters["ent_coef"].default
     # SB3 writes use_sde into the policy_kwargs it is given; the recorded settings stay as run.
-    assert all("use_sde" not in config["policy_kwargs"] for config in configs)
+    assert all("use_sde" not in config["model"]["policy_kwargs"] for config in (semdice, apt))
 
     # Resume: every run is cached, so nothing is trained again and the result is the same.
     def fail(*args, **kwargs):

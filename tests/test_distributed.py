@@ -253,7 +253,7 @@ def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
     argv = [
         "--steps", "200", "--eval-points", "1", "--seeds", "0", "1", "--domains", "walker", "--methods", "apt",
         "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
-        "--semdice-knn-k", "3", "--apt-knn-k", "3", "--output", str(output), "--plot", str(tmp_path / "out.png"),
+        "--apt-knn-k", "3", "--output", str(output), "--plot", str(tmp_path / "out.png"),
         "--cache", str(cache), "--no-progress", "--workers", "2",
     ]  # fmt: skip
     benchmark.main(argv)

@@ -161,7 +161,7 @@ def test_copies_in_a_batch_are_not_each_others_neighbours():
         th.testing.assert_close(with_copies[row], plain[0])
     # Without the exclusion a copy's nearest neighbour is its twin at distance ~0.
     assert float(knn_distances(batch, 6)[0, 0]) < 1e-3
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_k=6, **TINY)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_k=6, knn_standardize=False, **TINY)
     fixed_units = model._log_density(batch).fixed_units_log_density
     expected = kozachenko_leonenko_log_density(plain[:1, -1], 3, 6, len(batch))
     th.testing.assert_close(fixed_units[[0, 64, 65, 66]], expected.expand(4))
@@ -205,9 +205,11 @@ def test_alpha_never_falls_below_min_alpha():
     assert float(model._temperatures()[0]) == pytest.approx(0.01)
 
 
-def test_default_ent_coef_is_the_information_projection_weight():
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
-    assert model.ent_coef_optimizer is None and float(model._temperatures()[1]) == 1.0
+def test_ent_coef_is_tuned_by_default_and_fixed_at_the_information_projection_weight_on_request():
+    tuned = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
+    assert tuned.ent_coef_optimizer is not None and float(tuned._temperatures()[1]) == 1.0  # "auto" starts at 1
+    fixed = SEMDICE("MlpPolicy", "Pendulum-v1", ent_coef=1.0, **TINY)
+    assert fixed.ent_coef_optimizer is None and float(fixed._temperatures()[1]) == 1.0
 
 
 @pytest.mark.parametrize("gradient_steps, train_freq", [(2, 1), (-1, 4)])

@@ -235,13 +235,14 @@ def test_model_saved_with_sb3_critic_loads(tmp_path, n_critics):
     assert SEMDICE.load(tmp_path / "new.zip").critic.optimizer.state_dict()["param_groups"] == saved["param_groups"]
 
 
-@pytest.mark.parametrize("n_critics", [1, 2])
-def test_copy_critic_hands_each_head_to_sac(n_critics):
+@pytest.mark.parametrize("n_critics", [1, 2, 3])
+def test_copy_critic_fills_each_sac_head(n_critics):
     semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "n_critics": n_critics}, **FAST).learn(50)
     model = make_finetune_model(SAC, "Pendulum-v1", semdice, copy_critic=True, warm_start=False, seed=1)
-    assert len(model.critic.q_networks) == n_critics
+    # SAC keeps its twin Q whatever SEMDICE used: its targets bootstrap, SEMDICE's do not.
+    assert len(model.critic.q_networks) == 2
     for index, q_network in enumerate(model.critic.q_networks):
-        source = semdice.critic.q_network_state_dict(index)
+        source = semdice.critic.q_network_state_dict(index % n_critics)
         for key, value in q_network.state_dict().items():
             if not key.startswith(f"{len(q_network) - 1}."):  # the output layer stays fresh
                 th.testing.assert_close(value, source[key], atol=0, rtol=0)

@@ -107,8 +107,8 @@ def test_train_and_enjoy_urlb_pretraining(walker_run):
     run_dir = walker_run / "logs" / "semdice" / f"{WALKER_NAME}_1"
     assert (run_dir / f"{WALKER_NAME}.zip").is_file()
     config = yaml.load((run_dir / WALKER_NAME / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
-    # The paper's settings from hyperparams/semdice.yml, where the command line did not override them.
-    assert config["learning_rate"] == 1e-4 and config["train_freq"] == 2 and config["f_divergence"] == "soft_chisq"
+    # The paper's budget from hyperparams/semdice.yml, where the command line did not override it.
+    assert config["learning_rate"] == 1e-4 and config["train_freq"] == 2 and "f_divergence" not in config  # the class default
     assert config["n_timesteps"] == 2e6
 
     result = run("enjoy", "--algo", "semdice", "--env", WALKER, "-f", "logs", "--no-render", "-n", "1000", cwd=walker_run)
@@ -254,9 +254,11 @@ def test_pretraining_hyperparameters():
     for domain in ("walker", "quadruped", "jaco"):
         entry = entries[f"urlb/{domain}-pretrain-v0"]
         assert gym.spec(f"urlb/{domain}-pretrain-v0")
-        assert (entry["learning_rate"], entry["batch_size"], entry["alpha"], entry["gamma"]) == (1e-4, 1024, 0.5, 0.99)
+        assert (entry["learning_rate"], entry["batch_size"]) == (1e-4, 1024)
         assert (entry["train_freq"], entry["gradient_steps"], entry["learning_starts"], entry["n_timesteps"]) == (2, 1, 5000, 2e6)
-        assert entry["policy_kwargs"] == "dict(net_arch=[256, 256], state_net_arch=[256, 256], actor_std=0.2)"
+        assert entry["policy_kwargs"] == "dict(net_arch=[256, 256], state_net_arch=[256, 256])"
+        # One configuration for every domain: the estimator and actor settings are the class defaults, not the yml's.
+        assert not {"alpha", "ent_coef", "knn_standardize", "knn_k", "f_divergence"} & set(entry)
 
 
 @pytest.mark.slow

@@ -247,6 +247,10 @@ def _stack_per_parameter(values: list[Any], is_weight: bool) -> Any:
         return values[0]
     return th.stack([value.t() if is_weight else value.unsqueeze(0) for value in values])
 
+# The fixed actor std of the default "auto" (scripts/tune_semdice.py, README "How the defaults were chosen").
+DEFAULT_ACTOR_STD = 1.0
+
+
 class SEMDICEPolicy(SACPolicy):
     """
     Policy class for SEMDICE: SB3's SAC actor, the Q networks as one :class:`EnsembleCritic`, plus
@@ -260,9 +264,11 @@ class SEMDICEPolicy(SACPolicy):
     :param state_net_arch: Hidden layer sizes of ``nu_net`` and ``mu_net`` (default ``[256, 256]``,
         the paper's shape).
     :param actor_std: A fixed, state-independent standard deviation of the actor's Gaussian (before
-        the tanh), like the authors' exploration std of 0.2; ``None`` (default) learns it as SAC does.
-        It is SAC's log-std layer frozen at zero weights and bias log(actor_std), so the hand-off to
-        SAC stays an exact copy (and SAC then learns the std from there).
+        the tanh), or ``None`` to learn it as SAC does. It is SAC's log-std layer frozen at zero weights and
+        bias log(actor_std), so the hand-off to SAC stays an exact copy (and SAC then learns the std from
+        there). ``"auto"`` (default): 1.0, the value ``scripts/tune_semdice.py`` chose (the authors' 0.2 scored
+        lowest on every domain, a learned std lower on quadruped and jaco), or ``None`` with ``use_sde``, whose
+        noise matrix replaces the log-std layer.
     """
 
     def __init__(
@@ -284,12 +290,14 @@ class SEMDICEPolicy(SACPolicy):
         n_critics: int = 2,
         share_features_extractor: bool = False,
         state_net_arch: list[int] | None = None,
-        actor_std: float | None = None,
+        actor_std: float | str | None = "auto",
     ):
         _check_observation_space(observation_space, features_extractor_class)
         _check_network_arguments(state_net_arch, n_critics)
+        if actor_std == "auto":
+            actor_std = None if use_sde else DEFAULT_ACTOR_STD
         if actor_std is not None and not (is_real(actor_std) and math.isfinite(actor_std)):
-            raise TypeError(f"actor_std must be a positive float (or None to learn the std), got {actor_std!r}.")
+            raise TypeError(f"actor_std must be a positive float, None to learn the std, or 'auto', got {actor_std!r}.")
         if actor_std is not None and not actor_std > 0:
             raise ValueError(f"actor_std must be > 0 (or None to learn the std), got {actor_std}.")
         if actor_std is not None and use_sde:

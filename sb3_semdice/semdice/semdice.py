@@ -287,13 +287,13 @@ class SEMDICE(OffPolicyAlgorithm):
         proposal is p^(dim/m), and the objective gains a novelty bonus (dim/m - 1) E[-log d_D], as in
         the authors' code; ``"intrinsic"`` removes it, and an int between m and dim sets it.
     :param knn_standardize: Divide each observation dimension by its running standard deviation
-        before the k-NN search, so that every dimension counts alike in the distances; otherwise
-        the dimensions with the largest raw spread (e.g. joint velocities) decide them.
+        before the k-NN search (the default), so that every dimension counts alike in the distances;
+        otherwise the dimensions with the largest raw spread (e.g. joint velocities) decide them.
     :param ent_coef: Weight of log pi in the actor's loss E_pi[ent_coef log pi - log w]. The optimal
         policy is pi* ∝ pi_D w, and the actor's loss is the information projection onto it,
-        E_pi[log pi - log w - log pi_D]; for a uniform behaviour policy pi_D that is ``ent_coef=1``,
-        the default. A float, or ``"auto"`` (``"auto_<init>"``) to tune it to ``target_entropy`` as
-        SAC does (SAC's heuristic for reward tasks, not SEMDICE's objective).
+        E_pi[log pi - log w - log pi_D]; for a uniform behaviour policy pi_D that is ``ent_coef=1``.
+        ``"auto"`` (``"auto_<init>"``), the default, tunes it to ``target_entropy`` as SAC does: it scored
+        higher on URLB's tuning seeds (``scripts/tune_semdice.py``; README, "How the defaults were chosen").
     :param target_entropy: Target policy entropy for ``ent_coef="auto"``; ``"auto"`` is -dim(A).
     :param nu_grad_penalty: Weight of a gradient penalty on nu (0 disables it).
     :param mu_grad_penalty: Weight of a gradient penalty on mu (0 disables it).
@@ -343,8 +343,8 @@ class SEMDICE(OffPolicyAlgorithm):
         knn_k: int = 6,
         knn_shift: float = 1e-6,
         knn_dim: int | str = "observation",
-        knn_standardize: bool = False,
-        ent_coef: float | str = 1.0,
+        knn_standardize: bool = True,
+        ent_coef: float | str = "auto",
         target_entropy: float | str = "auto",
         nu_grad_penalty: float = 0.0,
         mu_grad_penalty: float = 0.0,
