@@ -299,3 +299,13 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
 def test_study_checks_the_models_of_the_pretraining_benchmark(tmp_path, pretrained_dir, change, message):
     with pytest.raises(SystemExit, match=message.replace("[", r"\[").replace("]", r"\]")):
         study.main([*_argv(tmp_path, pretrained_dir), *change])
+
+
+def test_a_model_with_semdices_default_networks_is_adopted(tmp_path):
+    # The URLB benchmark now builds SEMDICE with its class defaults: its zip records no net_arch.
+    models = tmp_path / "models"
+    models.mkdir()
+    SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=0).save(models / "walker_semdice_seed0.zip")
+    args = study.parse_args(["--domains", "walker", "--pretrained-dir", str(models), "--pretrain-steps", "0"])
+    study.adopt_pretrained(args, tmp_path / "cache", [("walker", 0)])
+    assert study.pretrained_path(tmp_path / "cache", "walker", 0).exists()
