@@ -89,7 +89,13 @@ def test_gymnasium_check_env(env):
         gym_check_env(env, skip_render_check=True)
     # Only the warnings inherent to a wrapped dm-control env: the wrappers, and unbounded observations.
     expected = ("is different from the unwrapped version", "minimum value is -infinity", "maximum value is infinity")
-    unexpected = [str(w.message) for w in record if not any(text in str(w.message) for text in expected)]
+    # A ResourceWarning comes from the garbage collector, for whatever object of an earlier test it collects then
+    # (e.g. a database connection of the distributed tests), not from the env.
+    unexpected = [
+        str(w.message)
+        for w in record
+        if w.category is not ResourceWarning and not any(text in str(w.message) for text in expected)
+    ]
     assert not unexpected
 
 
