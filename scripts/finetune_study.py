@@ -141,16 +141,39 @@ def arm_label(arm: str) -> str:
     return f"warm start without {element}" if arm.startswith(f"{WARM}-") else f"warm start with {element}"
 
 
-def arm_warm_start(arm: str) -> WarmStart | None:
-    """:return: the arm's warm start; ``None`` for SAC from scratch and the plain hand-off"""
+def arm_warm_start(arm: str, base: dict[str, Any] | None = None) -> WarmStart | None:
+    """
+    :param base: ``WarmStart`` fields that replace its defaults in every warm arm (``--warm-start``)
+    :return: the arm's warm start; ``None`` for SAC from scratch and the plain hand-off
+    """
     overrides = HANDOFF_ARMS.get(arm)
-    return None if overrides is None else WarmStart(**overrides)
+    return None if overrides is None else WarmStart(**{**(base or {}), **overrides})
 
 
-def recorded_warm_start(arm: str) -> dict[str, Any] | None:
+def recorded_warm_start(arm: str, base: dict[str, Any] | None = None) -> dict[str, Any] | None:
     """:return: the arm's warm start as its runs record it (``None``: none), which tells stale cached runs apart"""
-    warm_start = arm_warm_start(arm)
+    warm_start = arm_warm_start(arm, base)
     return None if warm_start is None else asdict(warm_start)
+
+
+def parse_warm_start(text: str) -> dict[str, Any]:
+    """
+    :param text: a JSON object of ``WarmStart`` fields, e.g. ``'{"anchor_steps": 20000}'``
+    :return: the fields, checked by building a ``WarmStart`` from them
+    :raises ValueError: for text that is not a JSON object, an unknown field or a bad value
+    """
+    try:
+        fields = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--warm-start is not JSON ({error}): pass e.g. '{{\"anchor_steps\": 20000}}'.") from None
+    if not isinstance(fields, dict):
+        raise ValueError(f"--warm-start must be a JSON object of WarmStart fields, not {text!r}.")
+    known = set(WarmStart.__dataclass_fields__)
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise ValueError(f"--warm-start has unknown fields {unknown}: WarmStart's are {', '.join(sorted(known))}.")
+    WarmStart(**fields)
+    return fields
 
 
 def parse_eval_episodes(items: list[str]) -> dict[str, int]:
@@ -276,7 +299,7 @@ def finetune(
         model = SAC("MlpPolicy", env, policy_kwargs=network_kwargs(args), **kwargs)
     else:
         path = pretrained_path(folder, domain, seed)
-        model = make_finetune_model("sac", env, path, warm_start=arm_warm_start(arm), **kwargs)
+        model = make_finetune_model("sac", env, path, warm_start=arm_warm_start(arm, args.warm_start), **kwargs)
 
     episodes = args.eval_episodes[domain]
     initial_return, _ = evaluate_policy(model, eval_env, n_eval_episodes=episodes)
@@ -299,7 +322,7 @@ def finetune(
         "task": task,
         "arm": arm,
         "seed": seed,
-        "warm_start": recorded_warm_start(arm),
+        "warm_start": recorded_warm_start(arm, args.warm_start),
         "timesteps": [0, *evaluations.evaluations_timesteps],
         "returns": returns,
         "final_return": returns[-1],
@@ -357,10 +380,12 @@ def grid_runs(blocks: dict[str, dict[str, Any]]) -> list[tuple[str, str, str, in
     return list(dict.fromkeys(runs))
 
 
-def is_done(cache: dict[str, Any], domain: str, task: str, arm: str, seed: int) -> bool:
-    """:return: whether the cache holds the run, made with the arm's current warm start"""
+def is_done(
+    cache: dict[str, Any], domain: str, task: str, arm: str, seed: int, base: dict[str, Any] | None = None
+) -> bool:
+    """:return: whether the cache holds the run, made with the arm's current warm start (``base``: ``--warm-start``)"""
     run = cache.get(run_key(domain, task, arm, seed))
-    return run is not None and run.get("warm_start") == recorded_warm_start(arm)
+    return run is not None and run.get("warm_start") == recorded_warm_start(arm, base)
 
 
 def run_study(args: argparse.Namespace, runs: list[tuple[str, str, str, int]], folder: Path) -> dict[str, Any]:
@@ -372,7 +397,7 @@ def run_study(args: argparse.Namespace, runs: list[tuple[str, str, str, int]], f
     """
     cache_path = folder / "runs.json"
     cache = load_json(cache_path)
-    pending = [run for run in runs if not is_done(cache, *run)]
+    pending = [run for run in runs if not is_done(cache, *run, args.warm_start)]
     to_pretrain = sorted(
         {(d, s) for d, _, arm, s in pending if arm != SCRATCH and not pretrained_path(folder, d, s).exists()}
     )
@@ -651,6 +676,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="the ablation block's tasks",
     )  # fmt: skip
     parser.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
+    parser.add_argument(
+        "--warm-start", default="{}", metavar="JSON",
+        help="WarmStart fields that replace its defaults in every warm arm, e.g. '{\"anchor_steps\": 20000}' "
+        "(to tune on other seeds than the reported ones; a run made with other fields is redone)",
+    )  # fmt: skip
     parser.add_argument("--pretrain-steps", type=int, default=50_000, help="SEMDICE env steps per domain and seed")
     parser.add_argument(
         "--pretrained-dir",
@@ -678,6 +708,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("--eval-every must divide --finetune-steps, so that the last evaluation is the final return")
     try:
         args.eval_episodes = parse_eval_episodes(args.eval_episodes)
+        args.warm_start = parse_warm_start(args.warm_start)
         args.ablation_tasks = [parse_task_id(task_id) for task_id in dict.fromkeys(args.ablation_tasks)]
         check_backend(args.workers, args.ray_address)
     except ValueError as error:
@@ -727,7 +758,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     bootstrap = {"resamples": BOOTSTRAP_RESAMPLES, "confidence": CONFIDENCE, "seed": BOOTSTRAP_SEED}
     results = {
         "config": {**settings, "blocks": selection, "device": args.device, "bootstrap": bootstrap},
-        "warm_starts": {arm: recorded_warm_start(arm) for arm in dict.fromkeys(arm for _, _, arm, _ in grid)},
+        "warm_starts": {arm: recorded_warm_start(arm, args.warm_start) for arm in dict.fromkeys(a for _, _, a, _ in grid)},
         "seconds_per_1k_steps": timing,
         "pretrain_seconds": pretrain_seconds,
         "blocks": summaries,

@@ -131,6 +131,32 @@ def test_a_cached_run_made_with_another_warm_start_is_redone():
     assert study.is_done({"walker/stand/plain/seed0": {"warm_start": None}}, "walker", "stand", "plain", 0)
 
 
+def test_warm_start_flag_replaces_the_defaults_of_every_warm_arm_and_their_cache_entries():
+    base = study.parse_warm_start('{"anchor_steps": 20000, "anchor_weight": 2.0}')
+    assert base == {"anchor_steps": 20000, "anchor_weight": 2.0}
+    assert study.arm_warm_start("warm", base) == WarmStart(anchor_steps=20000, anchor_weight=2.0)
+    # An ablation arm's own switch still applies on top of the replaced defaults.
+    assert study.arm_warm_start("warm-anchor", base) == WarmStart(anchor=None, anchor_steps=20000, anchor_weight=2.0)
+    assert study.arm_warm_start("plain", base) is None
+    made_with_defaults = {"walker/walk/warm/seed100": {"warm_start": study.recorded_warm_start("warm")}}
+    assert not study.is_done(made_with_defaults, "walker", "walk", "warm", 100, base)
+    assert study.is_done(made_with_defaults, "walker", "walk", "warm", 100)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("{anchor_steps: 3}", "not JSON"),
+        ("[1]", "must be a JSON object"),
+        ('{"anchor_step": 3}', "unknown fields"),
+        ('{"anchor_steps": -3}', "anchor_steps must be an int >= 0"),
+    ],
+)
+def test_warm_start_flag_rejects_what_is_not_a_valid_warm_start(text, message):
+    with pytest.raises(ValueError, match=message):
+        study.parse_warm_start(text)
+
+
 def test_eval_episodes_flag_overrides_the_per_domain_defaults():
     assert study.parse_eval_episodes([]) == {"walker": 5, "quadruped": 10}
     assert study.parse_eval_episodes(["quadruped=12", "jaco=2"]) == {"walker": 5, "quadruped": 12, "jaco": 2}
