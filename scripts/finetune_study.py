@@ -675,7 +675,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--ablation-tasks", nargs="+", default=["walker/stand", "walker/walk"], metavar="DOMAIN/TASK",
         help="the ablation block's tasks",
     )  # fmt: skip
-    parser.add_argument("--ablation-seeds", nargs="+", type=int, default=[0])
+    parser.add_argument(
+        "--ablation-seeds", nargs="+", type=int, default=[100],
+        help="the ablation block's seeds: by default a tuning seed, not one of the reported --seeds, as the "
+        "ablations choose WarmStart's defaults",
+    )  # fmt: skip
     parser.add_argument(
         "--warm-start", default="{}", metavar="JSON",
         help="WarmStart fields that replace its defaults in every warm arm, e.g. '{\"anchor_steps\": 20000}' "

@@ -193,8 +193,10 @@ def test_study_flags_refuse_bad_input(argv, message, capsys):
 
 
 def test_blocks_share_runs_and_the_ablation_block_keeps_warm_as_its_reference():
-    args = study.parse_args(["--domains", "walker", "--tasks", "stand", "run", "--seeds", "0", "1"])
-    blocks = study.study_blocks(args)
+    main = ["--domains", "walker", "--tasks", "stand", "run", "--seeds", "0", "1"]
+    # The ablations choose the defaults, so by default they run on a tuning seed.
+    assert study.parse_args(main).ablation_seeds == [100]
+    blocks = study.study_blocks(study.parse_args([*main, "--ablation-seeds", "0"]))
     assert blocks["ablation"]["arms"] == ["warm", *study.ABLATION_ARMS]
     assert blocks["ablation"]["tasks"] == [("walker", "stand"), ("walker", "walk")]
     grid = study.grid_runs(blocks)
