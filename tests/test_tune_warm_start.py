@@ -1,0 +1,70 @@
+"""scripts/tune_warm_start.py: the score on hand-made curves, the seed guard, and one tiny real tuning."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from sb3_semdice import SEMDICE
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+@pytest.fixture(scope="module")
+def tune():
+    sys.path.insert(0, str(SCRIPTS))  # the script imports finetune_study from its folder
+    try:
+        spec = importlib.util.spec_from_file_location("tune_warm_start", SCRIPTS / "tune_warm_start.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.path.remove(str(SCRIPTS))
+
+
+def test_score_is_the_area_under_the_curve_normalised_by_the_step0_return(tune):
+    runs = [
+        {"task": "stand", "returns": [200.0, 180.0, 220.0]},  # 0.9, 1.1
+        {"task": "walk", "returns": [100.0, 50.0, 100.0]},  # 0.5, 1.0
+    ]
+    curves = tune.normalised_curves(runs)
+    assert curves == {"stand": [[1.0, 0.9, 1.1]], "walk": [[1.0, 0.5, 1.0]]}
+    assert tune.score(curves) == pytest.approx({"score": 0.875, "worst": 0.5, "final": 1.05})
+
+
+def test_every_variant_states_the_fields_it_tunes(tune):
+    # A variant's runs must not change meaning when WarmStart's defaults change.
+    assert all(set(tune.BASE) <= set(variant) for variant in tune.VARIANTS.values())
+    assert len({json.dumps(variant, sort_keys=True) for variant in tune.VARIANTS.values()}) == len(tune.VARIANTS)
+
+
+def test_the_reported_seeds_are_refused(tune, capsys):
+    with pytest.raises(SystemExit):
+        tune.parse_args(["--seeds", "100", "2", "--pretrained-dir", "models"])
+    assert "seeds [2] are the fine-tuning study's reported seeds" in capsys.readouterr().err
+
+
+def test_a_tiny_tuning_runs_each_variant_through_the_study_and_chooses_the_best(tmp_path, tune):
+    models = tmp_path / "models"
+    models.mkdir()
+    model = SEMDICE(
+        "MlpPolicy", "urlb/walker-pretrain-v0", learning_starts=100, batch_size=16, buffer_size=150,
+        policy_kwargs=dict(net_arch=[16, 16], state_net_arch=[16, 16]), seed=100,
+    )  # fmt: skip
+    model.learn(150).save(models / "walker_semdice_seed100.zip")
+    study_args = ["--pretrain-steps", "150", "--finetune-steps", "200", "--eval-every", "100", "--learning-starts", "50"]
+    study_args += ["--eval-episodes", "walker=1", "--net-width", "16", "--batch-size", "16", "--device", "cpu"]
+    argv = ["--pretrained-dir", str(models), "--variants", "base", "anchor20k", "--cache-dir", str(tmp_path / "cache")]
+    argv += ["--output", str(tmp_path / "tuning.json"), "--plot", str(tmp_path / "tuning.png"), "--study-args", *study_args]
+    result = tune.main(argv)
+
+    assert json.loads((tmp_path / "tuning.json").read_text()) == json.loads(json.dumps(result))
+    assert (tmp_path / "tuning.png").stat().st_size > 0
+    assert set(result["variants"]) == {"base", "anchor20k"}
+    for name, variant in result["variants"].items():
+        assert variant["warm_start"]["anchor_steps"] == tune.VARIANTS[name]["anchor_steps"]
+        assert set(variant["normalised_returns"]) == set(tune.TASKS)
+        assert all(curve[0] == 1.0 and len(curve) == 3 for curves in variant["normalised_returns"].values() for curve in curves)
+    assert result["chosen"] == max(result["variants"], key=lambda name: result["variants"][name]["score"])
