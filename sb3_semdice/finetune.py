@@ -140,8 +140,8 @@ def make_finetune_model(
     :param env: the downstream environment (its spaces must be those SEMDICE was pre-trained on)
     :param pretrained: a SEMDICE instance or the path of its zip
     :param copy_critic: also initialise the Q networks' hidden layers (see :func:`init_from_semdice`)
-    :param warm_start: ``True`` for :class:`WarmStart`'s defaults (provisional until the fine-tuning study
-        chooses them), a :class:`WarmStart`, or ``False`` / ``None`` for the plain hand-off: the algorithm's own class,
+    :param warm_start: ``True`` for :class:`WarmStart`'s defaults, a :class:`WarmStart`, or ``False`` / ``None``
+        for the plain hand-off: the algorithm's own class,
         which starts with SB3's uniform warm-up and settings
     :param kwargs: further arguments of the algorithm (``learning_rate``, ``seed``, ``device``, ...);
         entries of ``policy_kwargs`` override the architecture read from SEMDICE, and the hand-off
@@ -288,7 +288,7 @@ def _describe(value: Any) -> str:
     return value.__name__ if isinstance(value, type) else repr(value)
 
 
-# The warm start. Its defaults are provisional: scripts/finetune_study.py's ablations are to choose them.
+# The warm start.
 ANCHORS = ("mean", "kl")
 # Replay states on which the pre-trained actor's entropy / std is measured when the updates start.
 _EXPLORATION_STATES = 1024
@@ -299,7 +299,9 @@ class WarmStart:
     """
     How a SAC/TD3 model fine-tuned from SEMDICE starts, so that its first updates keep what pre-training learned
     instead of replacing the pre-trained actor with what a fresh critic's first noisy gradients say.
-    The defaults are provisional until the fine-tuning study (``scripts/finetune_study.py``) chooses them.
+    The defaults were chosen on tuning seed 100, apart from the fine-tuning study's reported seeds: the anchor's
+    weight and decay by ``scripts/tune_warm_start.py``, which elements are on by the ablation block of
+    ``scripts/finetune_study.py`` (README, "How the warm start's defaults were chosen").
 
     :param policy_warmup: collect the first ``learning_starts`` env steps (SB3's warm-up, with no updates)
         with the pre-trained policy instead of SB3's uniform random actions: SAC samples its actor,
@@ -317,7 +319,8 @@ class WarmStart:
         ``"mean"`` (squared distance of the squashed means), ``"kl"`` (SAC only: KL(pre-trained || actor)
         of the Gaussians, which tanh leaves unchanged) or ``None``
     :param anchor_weight: the penalty's weight at the first actor update after the critic warm-up
-    :param anchor_steps: the weight decays linearly to 0 over this many actor updates
+    :param anchor_steps: the weight decays linearly to 0 over this many actor updates; by default more than the
+        fine-tuning study's 7 000 actor updates, as the pre-trained walker forgot once the weight reached 0
     :param actor_lr_ramp_steps: the actor's learning rate rises linearly from 1 / this to its full value
         over this many actor updates after the critic warm-up (0: no ramp)
     """
@@ -327,8 +330,8 @@ class WarmStart:
     match_exploration: bool = True
     initial_ent_coef: float = 0.01
     anchor: str | None = "mean"
-    anchor_weight: float = 1.0
-    anchor_steps: int = 5000
+    anchor_weight: float = 5.0
+    anchor_steps: int = 20_000
     actor_lr_ramp_steps: int = 0
 
     def __post_init__(self) -> None:
@@ -699,7 +702,7 @@ def algorithm_kwargs(hyperparams: dict[str, Any], action_space: spaces.Space) ->
 
 def add_warm_start_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the warm start's flags (:class:`WarmStart`'s fields; unset ones keep its defaults) to ``parser``."""
-    group = parser.add_argument_group("warm start (see sb3_semdice.finetune.WarmStart; defaults provisional)")
+    group = parser.add_argument_group("warm start (see sb3_semdice.finetune.WarmStart)")
     group.add_argument("--no-warm-start", action="store_true", help="the plain hand-off: SB3's uniform warm-up and settings")
     group.add_argument("--no-policy-warmup", action="store_true", help="SB3's uniform random warm-up actions")
     group.add_argument("--critic-warmup-steps", type=int, help="first gradient steps that update the critic only")

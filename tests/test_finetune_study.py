@@ -266,7 +266,7 @@ def _argv(tmp_path, pretrained_dir):
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrained-dir", str(pretrained_dir)]
     argv += ["--pretrain-steps", str(PRETRAIN_STEPS), "--finetune-steps", "300", "--eval-every", "150"]
     argv += ["--learning-starts", "100", "--eval-episodes", "walker=1", "--net-width", str(WIDTH), "--batch-size", "32"]
-    argv += ["--ablation-arms", "warm-anchor", "--ablation-tasks", "walker/stand", "--device", "cpu"]
+    argv += ["--ablation-arms", "warm-anchor", "--ablation-tasks", "walker/stand", "--ablation-seeds", "0", "--device", "cpu"]
     argv += ["--out", str(tmp_path / "study.json"), "--figure", str(tmp_path / "study.png")]
     return argv + ["--cache-dir", str(tmp_path / "cache")]
 
