@@ -446,6 +446,16 @@ def block_curves(cache: dict[str, Any], block: dict[str, Any], arm: str) -> list
     ]
 
 
+def normalised_area(curves: list[np.ndarray]) -> float:
+    """
+    :param curves: per task, the evaluation returns of each seed, shape (seeds, evaluations)
+    :return: the mean over tasks, seeds and the evaluations after step 0 of the return divided by the step-0 return:
+        the area under the normalised curve, which a forgetting dip lowers and a gain raises. It compares arms that
+        start from the same actor (the step-0 returns are then equal), as the ablations and the warm-start tuning do
+    """
+    return float(np.concatenate([(returns[:, 1:] / returns[:, :1]).ravel() for returns in curves]).mean())
+
+
 def summarise_block(cache: dict[str, Any], block: dict[str, Any]) -> dict[str, Any]:
     """
     :return: the block's arms, tasks and seeds; ``per_task``: per task and arm the mean and std (over seeds, ddof 0)
@@ -474,6 +484,7 @@ def summarise_block(cache: dict[str, Any], block: dict[str, Any]) -> dict[str, A
         iqm, low, high = iqm_with_interval(scores)
         aggregate[arm] = {
             "final": {"iqm": final, "ci": [final_low, final_high]},
+            "normalised_area": normalised_area(scores),
             "curve": {"timesteps": timesteps, "iqm": iqm.tolist(), "low": low.tolist(), "high": high.tolist()},
         }
     tasks = [f"{domain}/{task}" for domain, task in block["tasks"]]
@@ -605,6 +616,8 @@ def markdown_table(summary: dict[str, Any]) -> str:
     iqms = [describe_iqm(summary["aggregate"][arm]["final"]) for arm in arms]
     grid = f"{len(summary['tasks'])} tasks x {len(summary['seeds'])} seeds"
     lines.append(f"| IQM [95 % CI] | {grid} | {' | '.join(iqms)} | |")
+    areas = [f"{summary['aggregate'][arm]['normalised_area']:.3f}" for arm in arms]
+    lines.append(f"| return / step 0, mean after step 0 | | {' | '.join(areas)} | |")
     return "\n".join(lines)
 
 

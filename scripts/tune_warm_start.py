@@ -93,11 +93,12 @@ def normalised_curves(runs: list[dict[str, Any]]) -> dict[str, list[list[float]]
 
 def score(curves: dict[str, list[list[float]]]) -> dict[str, float]:
     """
-    :return: ``score``, the mean over tasks and seeds of the normalised returns after step 0; ``worst``, the lowest
-        of them (the deepest dip); ``final``, the mean normalised final return
+    :return: ``score``, the study's ``normalised_area`` (the mean over tasks and seeds of the normalised returns after
+        step 0); ``worst``, the lowest of them (the deepest dip); ``final``, the mean normalised final return
     """
+    area = finetune_study.normalised_area([np.array(task) for task in curves.values()])
     after_start = np.array([curve[1:] for task in curves.values() for curve in task])
-    return {"score": float(after_start.mean()), "worst": float(after_start.min()), "final": float(after_start[:, -1].mean())}
+    return {"score": area, "worst": float(after_start.min()), "final": float(after_start[:, -1].mean())}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -214,6 +214,12 @@ def _row(task, warm_curve, scratch_final):
     return {"domain": domain, "task": name, "warm": warm, "scratch": {"mean": scratch_final}}
 
 
+def test_normalised_area_averages_the_returns_after_step_0_over_each_runs_step_0_return():
+    stand = np.array([[200.0, 180.0, 220.0], [100.0, 100.0, 100.0]])  # 0.9, 1.1; 1, 1
+    walk = np.array([[50.0, 25.0, 50.0]])  # 0.5, 1
+    assert study.normalised_area([stand, walk]) == pytest.approx((0.9 + 1.1 + 1 + 1 + 0.5 + 1) / 6)
+
+
 def test_goal_checks_count_the_tasks_run_and_compare_the_intervals():
     main = {
         "arms": ["scratch", "warm"],
