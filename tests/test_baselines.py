@@ -1,11 +1,9 @@
 """Baselines: APT's intrinsic reward against a hand computation, APT learning without env rewards, the
 random policy, and the URLB benchmark script end to end at a tiny size."""
 
-import importlib.util
 import inspect
 import json
 import math
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -19,6 +17,8 @@ import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
+
+from script_modules import load_script
 
 TINY = {"learning_starts": 100, "batch_size": 32, "knn_k": 4, "policy_kwargs": {"net_arch": [16, 16]}}
 
@@ -146,11 +146,7 @@ def test_random_policy():
 
 
 def _load_benchmark_script():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_urlb.py"
-    spec = importlib.util.spec_from_file_location("benchmark_urlb", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmark_urlb")
 
 
 # SEMDICE's networks at the size the test gives APT with --net-arch.
@@ -244,10 +240,7 @@ def test_benchmark_processes_can_share_one_cache(tmp_path):
 
 
 def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
-    path = Path(__file__).resolve().parents[1] / "scripts" / "summarize_ablations.py"
-    spec = importlib.util.spec_from_file_location("summarize_ablations", path)
-    summary = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(summary)
+    summary = load_script("summarize_ablations")
     folder = tmp_path / "ablations"
     folder.mkdir()
     curve = {"steps": [0, 50, 100], "entropy": [[10.0], [12.0], [11.0]]}

@@ -1,6 +1,5 @@
 """Scaling out: two tuning workers on one real PostgreSQL study, and the benchmark grids on a local Ray."""
 
-import importlib.util
 import io
 import json
 import multiprocessing
@@ -26,16 +25,11 @@ from tqdm import tqdm
 from sb3_semdice import grid
 from sb3_semdice.grid import GridRun, load_json, merge_json, relative_to, run_grid
 
+from script_modules import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 # PostgreSQL refuses to run as root (CI's user): the test server then runs as this one.
 UNPRIVILEGED_USER = "nobody"
-
-
-def _load_script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _free_port() -> int:
@@ -242,7 +236,7 @@ def test_grid_refuses_bad_workers_and_ray_it_lacks(tmp_path, monkeypatch):
 
 
 def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
-    benchmark = _load_script("benchmark_urlb")
+    benchmark = load_script("benchmark_urlb")
     run_one = benchmark.run_one
 
     def run_one_recording_its_process(*args, **kwargs):
@@ -275,7 +269,7 @@ def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
 
 
 def test_failed_benchmark_runs_are_named_and_the_rest_cached(tmp_path, monkeypatch):
-    benchmark = _load_script("benchmark_urlb")
+    benchmark = load_script("benchmark_urlb")
     real_run_one = benchmark.run_one
 
     def apt_crashes(domain, method, *args, **kwargs):
@@ -297,7 +291,7 @@ def test_failed_benchmark_runs_are_named_and_the_rest_cached(tmp_path, monkeypat
 
 
 def test_finetune_study_grid_on_ray(local_ray, tmp_path):
-    study = _load_script("finetune_study")
+    study = load_script("finetune_study")
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
     argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
     argv += ["--eval-every", "200", "--eval-episodes", "walker=1", "--arms", "scratch", "plain", "--ablation-arms"]
@@ -316,7 +310,7 @@ def test_finetune_study_grid_on_ray(local_ray, tmp_path):
 
 
 def test_study_fine_tuning_fails_with_its_pretraining_and_the_rest_is_cached(tmp_path, monkeypatch):
-    study = _load_script("finetune_study")
+    study = load_script("finetune_study")
 
     def pretraining_crashes(*args, **kwargs):
         raise RuntimeError("out of memory")

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,17 +13,9 @@ from sb3_semdice.common.aggregate import interquartile_mean, iqm_with_interval, 
 from sb3_semdice.finetune import WarmStart
 from sb3_semdice.grid import load_json
 
-ROOT = Path(__file__).resolve().parents[1]
+from script_modules import load_script
 
-
-def _load_study():
-    spec = importlib.util.spec_from_file_location("finetune_study", ROOT / "scripts" / "finetune_study.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-study = _load_study()
+study = load_script("finetune_study")
 
 
 # The aggregates, against hand computations.

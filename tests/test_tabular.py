@@ -1,9 +1,7 @@
 """Exactness tests of the tabular SEMDICE solver, its references and baselines."""
 
-import importlib.util
 import itertools
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +30,8 @@ from sb3_semdice.tabular import (
     state_occupancy,
     uniform_policy,
 )
+
+from script_modules import load_script
 
 NUM_STATES, NUM_ACTIONS, GAMMA = 20, 4, 0.95
 SEEDS = (0, 1, 2)
@@ -412,10 +412,7 @@ def test_policy_mixture_occupancy_is_the_weighted_mixture():
 
 
 def test_tabular_study_runs_end_to_end(tmp_path):
-    path = Path(__file__).resolve().parents[1] / "scripts" / "tabular_study.py"
-    spec = importlib.util.spec_from_file_location("tabular_study", path)
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    study = load_script("tabular_study")
     results = study.main(
         ["--seeds", "2", "--trajectories", "6", "--checkpoints", "3", "--states", "8", "--out-dir", str(tmp_path)]
     )

@@ -1,27 +1,17 @@
 """scripts/tune_warm_start.py: the score on hand-made curves, the seed guard, and one tiny real tuning."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
 from sb3_semdice import SEMDICE
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from script_modules import load_script
 
 
 @pytest.fixture(scope="module")
 def tune():
-    sys.path.insert(0, str(SCRIPTS))  # the script imports finetune_study from its folder
-    try:
-        spec = importlib.util.spec_from_file_location("tune_warm_start", SCRIPTS / "tune_warm_start.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.path.remove(str(SCRIPTS))
+    return load_script("tune_warm_start")
 
 
 def test_score_is_the_area_under_the_curve_normalised_by_the_step0_return(tune):

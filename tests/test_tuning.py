@@ -1,25 +1,15 @@
 """scripts/tune_semdice.py: the selection rule on hand-made results, its seed guard, and one tiny real run."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from script_modules import load_script
 
 
 @pytest.fixture(scope="module")
 def tune():
-    sys.path.insert(0, str(SCRIPTS))  # the script imports benchmark_urlb from its folder
-    try:
-        spec = importlib.util.spec_from_file_location("tune_semdice", SCRIPTS / "tune_semdice.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.path.remove(str(SCRIPTS))
+    return load_script("tune_semdice")
 
 
 def test_seed_spread_is_the_median_std_over_seeds(tune):
