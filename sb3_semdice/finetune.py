@@ -320,7 +320,7 @@ class WarmStart:
         of the Gaussians, which tanh leaves unchanged) or ``None``
     :param anchor_weight: the penalty's weight at the first actor update after the critic warm-up
     :param anchor_steps: the weight decays linearly to 0 over this many actor updates; by default more than the
-        fine-tuning study's 7 000 actor updates, as the pre-trained walker forgot once the weight reached 0
+        fine-tuning study's 6 000 actor updates, as the pre-trained walker forgot once the weight reached 0
     :param actor_lr_ramp_steps: the actor's learning rate rises linearly from 1 / this to its full value
         over this many actor updates after the critic warm-up (0: no ramp)
     """
