@@ -67,7 +67,7 @@ from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.baselines import APT  # noqa: E402
 from sb3_semdice.envs import urlb_env_id  # noqa: E402
 from sb3_semdice.evaluation import state_entropy  # noqa: E402
-from sb3_semdice.semdice.policies import SEMDICEPolicy  # noqa: E402
+from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH, SEMDICEPolicy  # noqa: E402
 from sb3_semdice.grid import (  # noqa: E402
     GridRun,
     check_backend,
@@ -172,9 +172,8 @@ def unmatched_settings(args: argparse.Namespace) -> list[str]:
     semdice, policy = defaults["SEMDICE"], defaults["SEMDICEPolicy"]
     semdice.update(args.semdice_kwargs)
     policy.update(args.semdice_kwargs.get("policy_kwargs", {}))
-    # SB3's default net_arch for SAC-style actors and critics, and SEMDICE's for nu and mu.
-    arch = [256, 256] if policy["net_arch"] is None else policy["net_arch"]
-    state_arch = [256, 256] if policy["state_net_arch"] is None else policy["state_net_arch"]
+    arch = DEFAULT_NET_ARCH if policy["net_arch"] is None else policy["net_arch"]
+    state_arch = DEFAULT_NET_ARCH if policy["state_net_arch"] is None else policy["state_net_arch"]
     pairs = {
         "batch_size": (semdice["batch_size"], args.batch_size),
         "learning_rate": (semdice["learning_rate"], args.learning_rate),

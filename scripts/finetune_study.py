@@ -74,9 +74,9 @@ from sb3_semdice.grid import (  # noqa: E402
     run_grid,
     save_json,
 )
+from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-SAC_DEFAULT_NET_ARCH = [256, 256]
 
 SCRATCH = "scratch"
 # The arms fine-tuned from SEMDICE: the WarmStart fields that differ from its defaults, or None for the plain hand-off.
@@ -267,8 +267,8 @@ def adopt_pretrained(args: argparse.Namespace, folder: Path, needed: list[tuple[
                 f"pass --pretrain-steps {steps}."
             )
         # The fine-tuned arms take the pre-trained networks: scratch must get the same ones to be comparable.
-        # A model built with SEMDICE's default networks saved no net_arch: SACPolicy's default, [256, 256].
-        net_arch = data["policy_kwargs"].get("net_arch") or SAC_DEFAULT_NET_ARCH
+        # A model built with SEMDICE's default networks saved no net_arch: SACPolicy's default.
+        net_arch = data["policy_kwargs"].get("net_arch") or list(DEFAULT_NET_ARCH)
         if net_arch != network_kwargs(args)["net_arch"]:
             raise SystemExit(
                 f"error: {source} has hidden layers {net_arch}, not --net-width {args.net_width}'s "

@@ -247,8 +247,11 @@ def _stack_per_parameter(values: list[Any], is_weight: bool) -> Any:
         return values[0]
     return th.stack([value.t() if is_weight else value.unsqueeze(0) for value in values])
 
+
 # The fixed actor std of the default "auto" (scripts/tune_semdice.py, README "How the defaults were chosen").
 DEFAULT_ACTOR_STD = 1.0
+# The hidden layers of SB3's SACPolicy without a net_arch (SEMDICE's actor and Q heads), and of nu and mu by default.
+DEFAULT_NET_ARCH = (256, 256)
 
 
 class SEMDICEPolicy(SACPolicy):
@@ -321,7 +324,7 @@ class SEMDICEPolicy(SACPolicy):
             n_critics=n_critics,
             share_features_extractor=share_features_extractor,
         )
-        self.state_net_arch = [256, 256] if state_net_arch is None else list(state_net_arch)
+        self.state_net_arch = list(DEFAULT_NET_ARCH if state_net_arch is None else state_net_arch)
         self.nu_net = self.make_state_function()
         self.mu_net = self.make_state_function()
         self.dual_optimizer = self.optimizer_class(
