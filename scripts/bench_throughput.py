@@ -7,11 +7,14 @@ Three measurements (``--measure``, all by default):
   walker-walk through Shimmy with its observation flattened (``urlb/walker-walk-v0``: SB3's own
   ``CombinedExtractor`` and ``DictReplayBuffer`` both fail on the scalar ``height`` entry of
   Shimmy's Dict observation), with the same actor/critic ``net_arch``, batch size, ``train_freq``
-  and ``gradient_steps``.
+  and ``gradient_steps``. A third arm times SEMDICE with one Q head (``n_critics=1``).
 - ``cost-curve``: updates per second against the batch size (observation size 24, walker's) and
   against the observation size (batch 256), where the in-batch k-NN's B^2 * dim term shows. The
   env draws Gaussian observations (no simulator to wait for) and 6-dimensional actions; each
   model's buffer is filled first, then ``train`` is timed.
+- ``breakdown``: where SEMDICE's update spends its time at each ``--batch-sizes``, on the cost curve's
+  Gaussian env: milliseconds per update in each named step of ``SEMDICE._update`` (timed by wrapping the
+  model's methods), with SAC's whole update beside it.
 - ``memory``: the bytes of the replay buffers' arrays for ``--memory-buffer-size`` transitions
   of walker and quadruped, SEMDICE's against SB3's ``ReplayBuffer``. Arrays are allocated with
   ``np.zeros`` and never written here, so the OS commits none of them.
@@ -21,9 +24,15 @@ both alike; every table gives the median and the per-round range.
 
     python scripts/bench_throughput.py --threads 1 --rounds 5 --steps 200   # the README's figures
     python scripts/bench_throughput.py --quick   # tiny sizes, written to the temp folder: does it run?
+    # URLB scale on a GPU: both at hidden 256, then SAC's URLB size [1024, 1024] beside it
+    python scripts/bench_throughput.py --device cuda --measure env-steps cost-curve breakdown --batch-sizes 1024 --out benchmarks/throughput_gpu.json
+    python scripts/bench_throughput.py --device cuda --measure env-steps --batch-sizes 1024 --hidden 1024 --out benchmarks/throughput_gpu_1024.json
 
-Writes ``benchmarks/throughput.json``, ``benchmarks/throughput.png`` (env steps/s) and
-``benchmarks/throughput_curve.png`` (the cost curve), and prints the tables.
+On a GPU each timed call ends in a host synchronisation (an env step reads the action; ``train`` reads its
+logged means), so the wall clock holds the kernels' time.
+
+Writes ``benchmarks/throughput.json``, ``benchmarks/throughput.png`` (env steps/s),
+``benchmarks/throughput_curve.png`` (the cost curve) and ``benchmarks/throughput_breakdown.png``, and prints the tables.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ import os
 import platform
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +62,21 @@ from sb3_semdice import SEMDICE, DICEReplayBuffer  # noqa: E402
 from sb3_semdice.common.buffers import held_nbytes  # noqa: E402
 
 ALGORITHMS = {"SAC": SAC, "SEMDICE": SEMDICE}
-MEASUREMENTS = ("env-steps", "cost-curve", "memory")
+# The env-steps measurement also times SEMDICE with one Q head, the largest cut of arithmetic that keeps the
+# estimator (its Q target never bootstraps on Q), so the README can say what the default's second head costs.
+ONE_Q_HEAD = "SEMDICE n_critics=1"
+ENV_STEP_ARMS = (*ALGORITHMS, ONE_Q_HEAD)
+MEASUREMENTS = ("env-steps", "cost-curve", "breakdown", "memory")
+# The steps of SEMDICE._update the breakdown times, by the method that runs each; the optimizer steps are timed apart.
+UPDATE_STEPS = {
+    "_log_density": "k-NN log-density",
+    "_dual_loss": "nu, mu forward and the dual",
+    "_q_loss": "Q heads forward and loss",
+    "_actor_loss": "actor and frozen Q heads forward",
+    "_backward_and_check": "every backward and the finiteness check",
+}
+OPTIMIZER_STEPS = "optimizer steps"
+REST = "sampling and the rest"
 # Walker's action size, kept for every observation size so that only the observation size varies.
 CURVE_ACTION_SIZE = 6
 # dm-control's episode length, which sets how many episode starts a full SEMDICE buffer holds.
@@ -100,16 +124,20 @@ class GaussianObservationEnv(gym.Env):
 
 
 def policy_kwargs(name: str, hidden: int) -> dict:
-    """The same ``net_arch`` for every network of both algorithms."""
+    """The same ``net_arch`` for every network of every arm; ``ONE_Q_HEAD`` also sets ``n_critics=1``."""
     kwargs: dict = dict(net_arch=[hidden, hidden])
-    if name == "SEMDICE":
+    if name != "SAC":
         kwargs["state_net_arch"] = [hidden, hidden]
+    if name == ONE_Q_HEAD:
+        kwargs["n_critics"] = 1
     return kwargs
 
 
-def build(name: str, env_id: str, hidden: int, batch_size: int, train_freq: int, gradient_steps: int, seed: int):
-    """One model per algorithm, warmed up past ``learning_starts`` so that every measured step updates."""
-    model = ALGORITHMS[name](
+def build(
+    name: str, env_id: str, hidden: int, batch_size: int, train_freq: int, gradient_steps: int, seed: int, device: str
+):
+    """One model per arm, warmed up past ``learning_starts`` so that every measured step updates."""
+    model = ALGORITHMS.get(name, SEMDICE)(
         "MlpPolicy",
         gym.make(env_id),
         batch_size=batch_size,
@@ -118,13 +146,13 @@ def build(name: str, env_id: str, hidden: int, batch_size: int, train_freq: int,
         gradient_steps=gradient_steps,
         policy_kwargs=policy_kwargs(name, hidden),
         seed=seed,
-        device="cpu",
+        device=device,
     )
     model.learn(batch_size + 50)
     return model
 
 
-def build_filled(name: str, obs_size: int, hidden: int, batch_size: int, seed: int):
+def build_filled(name: str, obs_size: int, hidden: int, batch_size: int, seed: int, device: str):
     """
     A model whose buffer holds ``2 * batch_size`` transitions of :class:`GaussianObservationEnv`, after one update.
 
@@ -139,7 +167,7 @@ def build_filled(name: str, obs_size: int, hidden: int, batch_size: int, seed: i
         learning_starts=fill_steps,
         policy_kwargs=policy_kwargs(name, hidden),
         seed=seed,
-        device="cpu",
+        device=device,
     )
     model.learn(fill_steps + 1)
     return model
@@ -157,26 +185,79 @@ def updates_per_second(model, batch_size: int, updates: int) -> float:
     return updates / (time.perf_counter() - start)
 
 
+@contextmanager
+def timed_update_steps(model, totals: dict[str, float]):
+    """While open, add the seconds spent in each of ``UPDATE_STEPS`` and in the optimizers' steps to ``totals``."""
+    synchronize = th.cuda.synchronize if model.device.type == "cuda" else (lambda: None)
+    owners = [(model, name, label) for name, label in UPDATE_STEPS.items()]
+    owners += [(optimizer, "step", OPTIMIZER_STEPS) for optimizer in model._named_optimizers().values()]
+
+    def timed(method, label):
+        def call(*args, **kwargs):
+            synchronize()
+            start = time.perf_counter()
+            result = method(*args, **kwargs)
+            synchronize()
+            totals[label] = totals.get(label, 0.0) + time.perf_counter() - start
+            return result
+
+        return call
+
+    for owner, name, label in owners:
+        setattr(owner, name, timed(getattr(owner, name), label))
+    try:
+        yield
+    finally:
+        for owner, name, _ in owners:
+            delattr(owner, name)  # the instance attribute shadowed the class's method
+
+
+def measure_breakdown(args: argparse.Namespace) -> list[dict]:
+    """Milliseconds per update in each step of SEMDICE's update, and SAC's whole update, at each of ``--batch-sizes``."""
+    rows = []
+    updates = args.curve_updates * args.curve_rounds
+    for batch_size in tqdm(args.batch_sizes, desc="breakdown"):
+        models = {name: build_filled(name, args.curve_batch_obs_size, args.hidden, batch_size, args.seed, args.device) for name in ALGORITHMS}
+        for model in models.values():
+            model.train(gradient_steps=1, batch_size=batch_size)  # warm-up at this size
+        sac_ms = 1000 / updates_per_second(models["SAC"], batch_size, updates)
+        totals: dict[str, float] = {}
+        with timed_update_steps(models["SEMDICE"], totals):
+            semdice_ms = 1000 / updates_per_second(models["SEMDICE"], batch_size, updates)
+        steps_ms = {label: 1000 * seconds / updates for label, seconds in totals.items()}
+        steps_ms[REST] = semdice_ms - sum(steps_ms.values())
+        rows.append(dict(batch_size=batch_size, obs_size=args.curve_batch_obs_size, updates=updates,
+                         sac_ms_per_update=sac_ms, semdice_ms_per_update=semdice_ms, semdice_steps_ms=steps_ms))
+    return rows
+
+
+def _ratios(rates: dict[str, list[float]], name: str) -> tuple[list[float], float]:
+    """The arm ``name``'s rate / SAC's: per round, and of the medians."""
+    per_round = [rate / sac for rate, sac in zip(rates[name], rates["SAC"])]
+    return per_round, float(np.median(rates[name]) / np.median(rates["SAC"]))
+
+
 def compare(rates: dict[str, list[float]], unit: str) -> dict:
-    """Per-round rates of both algorithms: medians, per-round ranges and SEMDICE / SAC ratios."""
-    ratios = [semdice / sac for semdice, sac in zip(rates["SEMDICE"], rates["SAC"])]
-    return {
+    """Per-round rates of every arm: medians, per-round ranges and SEMDICE / SAC ratios (also with one Q head, if timed)."""
+    row = {
         unit: rates,
         f"median_{unit}": {name: float(np.median(values)) for name, values in rates.items()},
         f"range_{unit}": {name: [min(values), max(values)] for name, values in rates.items()},
-        "ratio_per_round": ratios,
-        "ratio": float(np.median(rates["SEMDICE"]) / np.median(rates["SAC"])),
     }
+    row["ratio_per_round"], row["ratio"] = _ratios(rates, "SEMDICE")
+    if ONE_Q_HEAD in rates:
+        row["one_q_head_ratio_per_round"], row["one_q_head_ratio"] = _ratios(rates, ONE_Q_HEAD)
+    return row
 
 
 def measure_env_steps(args: argparse.Namespace) -> list[dict]:
     results = []
     for batch_size in args.batch_sizes:
         models = {
-            name: build(name, args.env, args.hidden, batch_size, args.train_freq, args.gradient_steps, args.seed)
-            for name in ALGORITHMS
+            name: build(name, args.env, args.hidden, batch_size, args.train_freq, args.gradient_steps, args.seed, args.device)
+            for name in ENV_STEP_ARMS
         }
-        rates: dict[str, list[float]] = {name: [] for name in ALGORITHMS}
+        rates: dict[str, list[float]] = {name: [] for name in ENV_STEP_ARMS}
         for _ in tqdm(range(args.rounds), desc=f"batch {batch_size}"):
             for name, model in models.items():
                 rates[name].append(steps_per_second(model, args.steps))
@@ -199,7 +280,7 @@ def measure_cost_curve(args: argparse.Namespace) -> dict:
     largest_batch_size = max(*args.curve_batch_sizes, args.curve_obs_batch_size)
     vs_batch_size, vs_observation_size = [], []
     for obs_size in tqdm(sorted({*args.curve_obs_sizes, args.curve_batch_obs_size}), desc="cost curve"):
-        models = {name: build_filled(name, obs_size, args.hidden, largest_batch_size, args.seed) for name in ALGORITHMS}
+        models = {name: build_filled(name, obs_size, args.hidden, largest_batch_size, args.seed, args.device) for name in ALGORITHMS}
         if obs_size == args.curve_batch_obs_size:
             for batch_size in args.curve_batch_sizes:
                 vs_batch_size.append(dict(obs_size=obs_size, batch_size=batch_size, **measure_updates(models, batch_size, args)))
@@ -268,6 +349,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--quick", action="store_true", help=f"tiny sizes, to check that the script runs; sets {sorted(QUICK)}")
     parser.add_argument("--threads", type=int, default=th.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu", help="torch device of every model, e.g. cuda (default: cpu)")
     parser.add_argument("--out", type=Path, help="default: benchmarks/throughput.json; with --quick, in the temp folder")
     args = parser.parse_args(argv)
     if args.quick:
@@ -275,9 +357,12 @@ def main(argv: list[str] | None = None) -> dict:
     if args.out is None:
         args.out = Path(tempfile.gettempdir(), "throughput_quick.json") if args.quick else Path("benchmarks/throughput.json")
     th.set_num_threads(args.threads)
+    if th.device(args.device).type == "cuda" and not th.cuda.is_available():
+        parser.error(f"--device {args.device}: this torch sees no CUDA device; drop --device or run where one is.")
 
     report: dict = dict(
-        config=dict(vars(args), out=str(args.out), torch=th.__version__, machine=platform.processor() or platform.machine()),
+        config=dict(vars(args), out=str(args.out), torch=th.__version__, machine=platform.processor() or platform.machine(),
+                    accelerator=th.cuda.get_device_name(args.device) if th.device(args.device).type == "cuda" else None),
     )
     if "memory" in args.measure:
         report["memory"] = measure_memory(args)
@@ -285,6 +370,8 @@ def main(argv: list[str] | None = None) -> dict:
         report["results"] = measure_env_steps(args)
     if "cost-curve" in args.measure:
         report["cost_curve"] = measure_cost_curve(args)
+    if "breakdown" in args.measure:
+        report["breakdown"] = measure_breakdown(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
     print_tables(report)
@@ -292,6 +379,8 @@ def main(argv: list[str] | None = None) -> dict:
         plot(report, args.out.with_suffix(".png"))
     if "cost_curve" in report:
         plot_cost_curve(report, args.out.with_name(f"{args.out.stem}_curve.png"))
+    if "breakdown" in report:
+        plot_breakdown(report, args.out.with_name(f"{args.out.stem}_breakdown.png"))
     return report
 
 
@@ -300,8 +389,9 @@ def _median_and_range(row: dict, unit: str, name: str) -> str:
     return f"{row[f'median_{unit}'][name]:.1f} ({low:.1f}-{high:.1f})"
 
 
-def _ratio_and_range(row: dict) -> str:
-    return f"{row['ratio']:.2f} ({min(row['ratio_per_round']):.2f}-{max(row['ratio_per_round']):.2f})"
+def _ratio_and_range(row: dict, prefix: str = "") -> str:
+    per_round = row[f"{prefix}ratio_per_round"]
+    return f"{row[f'{prefix}ratio']:.2f} ({min(per_round):.2f}-{max(per_round):.2f})"
 
 
 def print_tables(report: dict) -> None:
@@ -321,12 +411,13 @@ def print_tables(report: dict) -> None:
         print(f"\n{config['env']}, net [{config['hidden']}, {config['hidden']}], train_freq {config['train_freq']}, "
               f"gradient_steps {config['gradient_steps']}, {config['threads']} torch thread(s), "
               f"{config['rounds']} rounds of {config['steps']} steps (median; per-round range)")
-        print("| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC |")
-        print("|---|---|---|---|")
+        print(f"| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {ONE_Q_HEAD} steps/s | its ratio to SAC |")
+        print("|---|---|---|---|---|---|")
         for row in report["results"]:
             print(
                 f"| {row['batch_size']} | {_median_and_range(row, 'steps_per_second', 'SAC')} | "
-                f"{_median_and_range(row, 'steps_per_second', 'SEMDICE')} | {_ratio_and_range(row)} |"
+                f"{_median_and_range(row, 'steps_per_second', 'SEMDICE')} | {_ratio_and_range(row)} | "
+                f"{_median_and_range(row, 'steps_per_second', ONE_Q_HEAD)} | {_ratio_and_range(row, 'one_q_head_')} |"
             )
     if "cost_curve" in report:
         curve = report["cost_curve"]
@@ -341,6 +432,17 @@ def print_tables(report: dict) -> None:
                 f"{_median_and_range(row, 'updates_per_second', 'SEMDICE')} | {_ratio_and_range(row)} |"
             )
 
+    if "breakdown" in report:
+        rows = report["breakdown"]
+        print(f"\nms per update, net [{config['hidden']}, {config['hidden']}], obs size {rows[0]['obs_size']}, "
+              f"{config['threads']} torch thread(s), {rows[0]['updates']} updates")
+        print("| step | " + " | ".join(f"batch {row['batch_size']}" for row in rows) + " |")
+        print("|---|" + "---|" * len(rows))
+        for label in rows[0]["semdice_steps_ms"]:
+            print(f"| {label} | " + " | ".join(f"{row['semdice_steps_ms'][label]:.2f}" for row in rows) + " |")
+        print("| **SEMDICE update** | " + " | ".join(f"**{row['semdice_ms_per_update']:.2f}**" for row in rows) + " |")
+        print("| SAC update | " + " | ".join(f"{row['sac_ms_per_update']:.2f}" for row in rows) + " |")
+
 
 def plot(report: dict, path: Path) -> None:
     import matplotlib
@@ -350,20 +452,21 @@ def plot(report: dict, path: Path) -> None:
 
     results = report["results"]
     fig, ax = plt.subplots(figsize=(6, 4))
-    width = 0.38
-    for offset, name in ((-width / 2, "SAC"), (width / 2, "SEMDICE")):
+    width = 0.27
+    for offset, name in zip((-width, 0.0, width), ENV_STEP_ARMS):
         positions = np.arange(len(results)) + offset
         values = [row["steps_per_second"][name] for row in results]
         ax.bar(positions, [np.median(v) for v in values], width, label=name,
                yerr=[[np.median(v) - min(v) for v in values], [max(v) - np.median(v) for v in values]], capsize=4)
     for index, row in enumerate(results):
         top = max(max(values) for values in row["steps_per_second"].values())
-        ax.text(index, top * 1.05, f"ratio {row['ratio']:.2f}", ha="center")
+        ax.text(index, top * 1.05, f"ratios {row['ratio']:.2f} / {row['one_q_head_ratio']:.2f}", ha="center")
     ax.set_xticks(np.arange(len(results)), [f"batch {row['batch_size']}" for row in results])
     config = report["config"]
     ax.set_ylabel("env steps / s (with updates)")
-    ax.set_title(f"{config['env']}, hidden {config['hidden']}, {config['threads']} thread(s)")
-    ax.legend(loc="lower left")
+    ax.set_title(f"{config['env']}, hidden {config['hidden']}, {config['threads']} thread(s); "
+                 "ratios to SAC: SEMDICE / one Q head", fontsize=9)
+    ax.legend(loc="upper right")
     ax.margins(y=0.15)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -396,6 +499,31 @@ def plot_cost_curve(report: dict, path: Path) -> None:
         ax.legend()
     fig.suptitle(f"hidden {config['hidden']}, action size {curve['action_size']}, {config['threads']} thread(s); "
                  "bars: per-round range")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_breakdown(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, config = report["breakdown"], report["config"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    positions = np.arange(len(rows))
+    bottom = np.zeros(len(rows))
+    for label in rows[0]["semdice_steps_ms"]:
+        values = np.array([row["semdice_steps_ms"][label] for row in rows])
+        ax.bar(positions - 0.2, values, 0.4, bottom=bottom, label=label)
+        bottom += values
+    ax.bar(positions + 0.2, [row["sac_ms_per_update"] for row in rows], 0.4, color="grey", label="SAC (whole update)")
+    ax.set_xticks(positions, [f"batch {row['batch_size']}" for row in rows])
+    ax.set(ylabel="ms per update", title=f"SEMDICE's update by step (left) vs SAC's (right); hidden {config['hidden']}, "
+           f"{config['threads']} thread(s)")
+    ax.title.set_fontsize(9)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

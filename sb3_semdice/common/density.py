@@ -72,7 +72,8 @@ def knn_distances(
     for start in range(0, points.shape[0], chunk_size):
         distances = th.cdist(points[start : start + chunk_size], reference)
         if keys is not None:
-            distances = distances.masked_fill(keys[start : start + chunk_size, None] == keys[None, :], math.inf)
+            # In place: cdist's result is ours, and a second B x B matrix would cost as much as the search.
+            distances.masked_fill_(keys[start : start + chunk_size, None] == keys[None, :], math.inf)
         chunks.append(th.topk(distances, needed, dim=1, largest=False).values)
     nearest = th.cat(chunks)
     if exclude_duplicates:

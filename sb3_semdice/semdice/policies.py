@@ -42,7 +42,7 @@ def create_state_function_net(features_dim: int, net_arch: list[int]) -> nn.Sequ
         raise ValueError("The nu/mu networks need at least one hidden layer: pass a non-empty state_net_arch.")
     layers: list[nn.Module] = [nn.Linear(features_dim, net_arch[0]), nn.LayerNorm(net_arch[0]), nn.Tanh()]
     for in_dim, out_dim in zip(net_arch[:-1], net_arch[1:]):
-        layers += [nn.Linear(in_dim, out_dim), nn.ReLU()]
+        layers += [nn.Linear(in_dim, out_dim), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(net_arch[-1], 1))
     return nn.Sequential(*layers)
 
@@ -150,6 +150,8 @@ class EnsembleCritic(BaseModel):
         sizes = [features_dim + get_action_dim(self.action_space), *self.net_arch, 1]
         self.layers = nn.ModuleList(EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:]))
         self.activation = activation_fn()
+        if type(self.activation) is nn.ReLU:
+            self.activation.inplace = True
 
     def features(self, obs: PyTorchObs) -> th.Tensor:
         """The features the heads read; a shared extractor is trained by the actor only."""

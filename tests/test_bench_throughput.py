@@ -1,0 +1,70 @@
+"""scripts/bench_throughput.py at its --quick sizes: every measurement runs and reports what the README's tables read."""
+
+import json
+
+import pytest
+from script_modules import load_script
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return load_script("bench_throughput")
+
+
+def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
+    out = tmp_path / "throughput.json"
+    report = bench.main(["--quick", "--threads", "1", "--out", str(out)])
+    assert json.loads(out.read_text()) == report
+    assert out.with_suffix(".png").stat().st_size > 0
+    assert (tmp_path / "throughput_curve.png").stat().st_size > 0
+
+    (row,) = report["results"]
+    assert set(row["steps_per_second"]) == {"SAC", "SEMDICE", bench.ONE_Q_HEAD}
+    rounds = report["config"]["rounds"]
+    for prefix in ("", "one_q_head_"):
+        per_round = row[f"{prefix}ratio_per_round"]
+        assert len(per_round) == rounds and all(ratio > 0 for ratio in per_round)
+    name = bench.ONE_Q_HEAD
+    assert row["one_q_head_ratio"] == pytest.approx(row["median_steps_per_second"][name] / row["median_steps_per_second"]["SAC"])
+
+    curve = report["cost_curve"]
+    assert [point["batch_size"] for point in curve["vs_batch_size"]] == report["config"]["curve_batch_sizes"]
+    assert [point["obs_size"] for point in curve["vs_observation_size"]] == report["config"]["curve_obs_sizes"]
+    (breakdown,) = report["breakdown"]
+    steps = breakdown["semdice_steps_ms"]
+    assert set(steps) == {*bench.UPDATE_STEPS.values(), bench.OPTIMIZER_STEPS, bench.REST}
+    assert all(steps[label] > 0 for label in (*bench.UPDATE_STEPS.values(), bench.OPTIMIZER_STEPS))
+    assert sum(steps.values()) == pytest.approx(breakdown["semdice_ms_per_update"])
+    assert breakdown["sac_ms_per_update"] > 0
+    assert (tmp_path / "throughput_breakdown.png").stat().st_size > 0
+    for memory in report["memory"]:
+        assert memory["ratio"]["store_initial_observations_false"] == pytest.approx(1.0, abs=1e-3)
+        assert memory["ratio"]["full"] <= 1.01
+
+
+def test_one_q_head_arm_differs_from_the_default_only_in_its_head_count(bench):
+    default, one_head = bench.policy_kwargs("SEMDICE", 16), bench.policy_kwargs(bench.ONE_Q_HEAD, 16)
+    assert one_head == {**default, "n_critics": 1}
+    assert "state_net_arch" not in bench.policy_kwargs("SAC", 16)
+
+
+def test_a_cuda_device_without_cuda_is_refused_by_name(bench, capsys):
+    if bench.th.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(SystemExit):
+        bench.main(["--quick", "--device", "cuda"])
+    assert "--device cuda" in capsys.readouterr().err
+
+
+def test_timing_the_update_steps_leaves_the_model_as_it_was(bench):
+    model = bench.build_filled("SEMDICE", obs_size=3, hidden=8, batch_size=16, seed=0, device="cpu")
+    totals: dict = {}
+    with bench.timed_update_steps(model, totals):
+        model.train(gradient_steps=2, batch_size=16)
+    assert set(totals) == {*bench.UPDATE_STEPS.values(), bench.OPTIMIZER_STEPS}
+    shadowed = [name for name in bench.UPDATE_STEPS if name in vars(model)]
+    shadowed += ["step" for optimizer in model._named_optimizers().values() if "step" in vars(optimizer)]
+    assert shadowed == []
+    counted = dict(totals)
+    model.train(gradient_steps=1, batch_size=16)
+    assert totals == counted  # no longer counting
