@@ -1,13 +1,13 @@
 """
 Throughput of SEMDICE against SB3's SAC, and the memory of their replay buffers.
 
-Three measurements (``--measure``, all by default):
+Four measurements (``--measure``, all by default):
 
 - ``env-steps``: environment steps per second with updates. Both algorithms run on the same env,
   walker-walk through Shimmy with its observation flattened (``urlb/walker-walk-v0``: SB3's own
   ``CombinedExtractor`` and ``DictReplayBuffer`` both fail on the scalar ``height`` entry of
   Shimmy's Dict observation), with the same actor/critic ``net_arch``, batch size, ``train_freq``
-  and ``gradient_steps``. A third arm times SEMDICE with one Q head (``n_critics=1``).
+  and ``gradient_steps``. A third arm times SEMDICE with twin Q heads (``n_critics=2``, SAC's count).
 - ``cost-curve``: updates per second against the batch size (observation size 24, walker's) and
   against the observation size (batch 256), where the in-batch k-NN's B^2 * dim term shows. The
   env draws Gaussian observations (no simulator to wait for) and 6-dimensional actions; each
@@ -19,7 +19,7 @@ Three measurements (``--measure``, all by default):
   of walker and quadruped, SEMDICE's against SB3's ``ReplayBuffer``. Arrays are allocated with
   ``np.zeros`` and never written here, so the OS commits none of them.
 
-SAC and SEMDICE are timed in alternating rounds within one process, so that machine load affects
+The arms are timed in alternating rounds within one process, so that machine load affects
 both alike; every table gives the median and the per-round range.
 
     python scripts/bench_throughput.py --threads 1 --rounds 5 --steps 200   # the README's figures
@@ -62,10 +62,10 @@ from sb3_semdice import SEMDICE, DICEReplayBuffer  # noqa: E402
 from sb3_semdice.common.buffers import held_nbytes  # noqa: E402
 
 ALGORITHMS = {"SAC": SAC, "SEMDICE": SEMDICE}
-# The env-steps measurement also times SEMDICE with one Q head, the largest cut of arithmetic that keeps the
-# estimator (its Q target never bootstraps on Q), so the README can say what the default's second head costs.
-ONE_Q_HEAD = "SEMDICE n_critics=1"
-ENV_STEP_ARMS = (*ALGORITHMS, ONE_Q_HEAD)
+# The env-steps measurement also times SEMDICE with SAC's twin Q heads, the default before one head was chosen
+# (its Q target never bootstraps on Q), so the README can say what the second head would cost.
+TWIN_Q_HEADS = "SEMDICE n_critics=2"
+ENV_STEP_ARMS = (*ALGORITHMS, TWIN_Q_HEADS)
 MEASUREMENTS = ("env-steps", "cost-curve", "breakdown", "memory")
 # The steps of SEMDICE._update the breakdown times, by the method that runs each; the optimizer steps are timed apart.
 UPDATE_STEPS = {
@@ -124,12 +124,12 @@ class GaussianObservationEnv(gym.Env):
 
 
 def policy_kwargs(name: str, hidden: int) -> dict:
-    """The same ``net_arch`` for every network of every arm; ``ONE_Q_HEAD`` also sets ``n_critics=1``."""
+    """The same ``net_arch`` for every network of every arm; ``TWIN_Q_HEADS`` also sets ``n_critics=2``."""
     kwargs: dict = dict(net_arch=[hidden, hidden])
     if name != "SAC":
         kwargs["state_net_arch"] = [hidden, hidden]
-    if name == ONE_Q_HEAD:
-        kwargs["n_critics"] = 1
+    if name == TWIN_Q_HEADS:
+        kwargs["n_critics"] = 2
     return kwargs
 
 
@@ -238,15 +238,15 @@ def _ratios(rates: dict[str, list[float]], name: str) -> tuple[list[float], floa
 
 
 def compare(rates: dict[str, list[float]], unit: str) -> dict:
-    """Per-round rates of every arm: medians, per-round ranges and SEMDICE / SAC ratios (also with one Q head, if timed)."""
+    """Per-round rates of every arm: medians, per-round ranges and SEMDICE / SAC ratios (also with twin Q heads, if timed)."""
     row = {
         unit: rates,
         f"median_{unit}": {name: float(np.median(values)) for name, values in rates.items()},
         f"range_{unit}": {name: [min(values), max(values)] for name, values in rates.items()},
     }
     row["ratio_per_round"], row["ratio"] = _ratios(rates, "SEMDICE")
-    if ONE_Q_HEAD in rates:
-        row["one_q_head_ratio_per_round"], row["one_q_head_ratio"] = _ratios(rates, ONE_Q_HEAD)
+    if TWIN_Q_HEADS in rates:
+        row["twin_q_heads_ratio_per_round"], row["twin_q_heads_ratio"] = _ratios(rates, TWIN_Q_HEADS)
     return row
 
 
@@ -411,13 +411,13 @@ def print_tables(report: dict) -> None:
         print(f"\n{config['env']}, net [{config['hidden']}, {config['hidden']}], train_freq {config['train_freq']}, "
               f"gradient_steps {config['gradient_steps']}, {config['threads']} torch thread(s), "
               f"{config['rounds']} rounds of {config['steps']} steps (median; per-round range)")
-        print(f"| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {ONE_Q_HEAD} steps/s | its ratio to SAC |")
+        print(f"| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {TWIN_Q_HEADS} steps/s | its ratio to SAC |")
         print("|---|---|---|---|---|---|")
         for row in report["results"]:
             print(
                 f"| {row['batch_size']} | {_median_and_range(row, 'steps_per_second', 'SAC')} | "
                 f"{_median_and_range(row, 'steps_per_second', 'SEMDICE')} | {_ratio_and_range(row)} | "
-                f"{_median_and_range(row, 'steps_per_second', ONE_Q_HEAD)} | {_ratio_and_range(row, 'one_q_head_')} |"
+                f"{_median_and_range(row, 'steps_per_second', TWIN_Q_HEADS)} | {_ratio_and_range(row, 'twin_q_heads_')} |"
             )
     if "cost_curve" in report:
         curve = report["cost_curve"]
@@ -460,12 +460,12 @@ def plot(report: dict, path: Path) -> None:
                yerr=[[np.median(v) - min(v) for v in values], [max(v) - np.median(v) for v in values]], capsize=4)
     for index, row in enumerate(results):
         top = max(max(values) for values in row["steps_per_second"].values())
-        ax.text(index, top * 1.05, f"ratios {row['ratio']:.2f} / {row['one_q_head_ratio']:.2f}", ha="center")
+        ax.text(index, top * 1.05, f"ratios {row['ratio']:.2f} / {row['twin_q_heads_ratio']:.2f}", ha="center")
     ax.set_xticks(np.arange(len(results)), [f"batch {row['batch_size']}" for row in results])
     config = report["config"]
     ax.set_ylabel("env steps / s (with updates)")
     ax.set_title(f"{config['env']}, hidden {config['hidden']}, {config['threads']} thread(s); "
-                 "ratios to SAC: SEMDICE / one Q head", fontsize=9)
+                 "ratios to SAC: SEMDICE / twin Q heads", fontsize=9)
     ax.legend(loc="upper right")
     ax.margins(y=0.15)
     fig.tight_layout()

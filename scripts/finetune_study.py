@@ -56,6 +56,7 @@ from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 from stable_baselines3.common.save_util import load_from_zip_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+import benchmark_urlb  # noqa: E402
 from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.common.aggregate import (  # noqa: E402
     BOOTSTRAP_RESAMPLES,
@@ -247,6 +248,35 @@ def pretrain(domain: str, seed: int, args: argparse.Namespace, path: Path, progr
     return {"seconds": time.perf_counter() - start}
 
 
+def pretrained_source(args: argparse.Namespace, domain: str, seed: int) -> Path:
+    """:return: ``--pretrained-dir``'s model of ``domain`` and ``seed``, which must exist"""
+    source = args.pretrained_dir / f"{domain}_semdice_seed{seed}.zip"
+    if not source.exists():
+        raise SystemExit(f"error: --pretrained-dir has no {source.name}; pre-train it or drop --pretrained-dir.")
+    return source
+
+
+def run_settings(args: argparse.Namespace, pretrained: list[tuple[str, int]]) -> dict[str, Any]:
+    """
+    What every run's result depends on, hashed into the cache folder's name. Besides the flags, that is
+    each adopted model's content, or (when the study pre-trains) SEMDICE's class defaults: a re-made model
+    or a changed default must not reuse the runs of the old one.
+
+    :param pretrained: the (domain, seed) pairs whose model the grid fine-tunes
+    """
+    settings: dict[str, Any] = {name: getattr(args, name) for name in RUN_SETTINGS}
+    if args.pretrained_dir is None:
+        settings["semdice_defaults"] = benchmark_urlb.semdice_defaults()
+        return settings
+    # Absolute in the fingerprint, relative to the repository in the JSON.
+    settings["pretrained_dir"] = str(args.pretrained_dir.resolve())
+    settings["pretrained_models"] = {
+        f"{domain}_seed{seed}": hashlib.sha1(pretrained_source(args, domain, seed).read_bytes()).hexdigest()[:12]
+        for domain, seed in pretrained
+    }
+    return settings
+
+
 def adopt_pretrained(args: argparse.Namespace, folder: Path, needed: list[tuple[str, int]]) -> None:
     """
     Put the models of ``--pretrained-dir`` (``scripts/benchmark_urlb.py --save-models``'s
@@ -256,9 +286,7 @@ def adopt_pretrained(args: argparse.Namespace, folder: Path, needed: list[tuple[
     :param needed: the (domain, seed) pairs whose model the grid fine-tunes
     """
     for domain, seed in needed:
-        source = args.pretrained_dir / f"{domain}_semdice_seed{seed}.zip"
-        if not source.exists():
-            raise SystemExit(f"error: --pretrained-dir has no {source.name}; pre-train it or drop --pretrained-dir.")
+        source = pretrained_source(args, domain, seed)
         data = load_from_zip_file(source, device="cpu", load_data=True)[0]
         steps = int(data["num_timesteps"])
         if steps != args.pretrain_steps:
@@ -749,16 +777,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     os.environ.setdefault("MUJOCO_GL", "disable")
     blocks = study_blocks(args)
     grid = grid_runs(blocks)
-    settings = {name: getattr(args, name) for name in RUN_SETTINGS}
-    if args.pretrained_dir is not None:
-        # Absolute in the fingerprint, relative to the repository in the JSON.
-        settings["pretrained_dir"] = str(args.pretrained_dir.resolve())
+    pretrained = sorted({(domain, seed) for domain, _, arm, seed in grid if arm != SCRATCH})
+    settings = run_settings(args, pretrained)
     fingerprint = hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
     # Absolute: Ray workers need not share this process's working directory.
     folder = args.cache_dir.resolve() / fingerprint
     folder.mkdir(parents=True, exist_ok=True)
     save_json(folder / "settings.json", settings)
-    pretrained = sorted({(domain, seed) for domain, _, arm, seed in grid if arm != SCRATCH})
     if args.pretrained_dir is not None:
         adopt_pretrained(args, folder, pretrained)
 

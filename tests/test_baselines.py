@@ -187,7 +187,6 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     assert "| walker |" in capsys.readouterr().out
     runs = json.loads(cache.read_text())
     assert len(runs) == 3
-    configs = [run["config"]["model"] for key, run in runs.items() if "random" not in key]
     semdice, apt = (next(run["config"] for key, run in runs.items() if f"/{method}/" in key) for method in ("semdice", "apt"))
     # SEMDICE gets the budget and what --semdice-kwargs replaces, nothing else: its class defaults do the rest.
     assert set(semdice["model"]) == {"buffer_size", "learning_starts", "train_freq", "gradient_steps", "knn_k", "batch_size", "policy_kwargs"}

@@ -19,13 +19,13 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
     assert (tmp_path / "throughput_curve.png").stat().st_size > 0
 
     (row,) = report["results"]
-    assert set(row["steps_per_second"]) == {"SAC", "SEMDICE", bench.ONE_Q_HEAD}
+    assert set(row["steps_per_second"]) == {"SAC", "SEMDICE", bench.TWIN_Q_HEADS}
     rounds = report["config"]["rounds"]
-    for prefix in ("", "one_q_head_"):
+    for prefix in ("", "twin_q_heads_"):
         per_round = row[f"{prefix}ratio_per_round"]
         assert len(per_round) == rounds and all(ratio > 0 for ratio in per_round)
-    name = bench.ONE_Q_HEAD
-    assert row["one_q_head_ratio"] == pytest.approx(row["median_steps_per_second"][name] / row["median_steps_per_second"]["SAC"])
+    name = bench.TWIN_Q_HEADS
+    assert row["twin_q_heads_ratio"] == pytest.approx(row["median_steps_per_second"][name] / row["median_steps_per_second"]["SAC"])
 
     curve = report["cost_curve"]
     assert [point["batch_size"] for point in curve["vs_batch_size"]] == report["config"]["curve_batch_sizes"]
@@ -42,9 +42,9 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
         assert memory["ratio"]["full"] <= 1.01
 
 
-def test_one_q_head_arm_differs_from_the_default_only_in_its_head_count(bench):
-    default, one_head = bench.policy_kwargs("SEMDICE", 16), bench.policy_kwargs(bench.ONE_Q_HEAD, 16)
-    assert one_head == {**default, "n_critics": 1}
+def test_twin_q_heads_arm_differs_from_the_default_only_in_its_head_count(bench):
+    default, twin_heads = bench.policy_kwargs("SEMDICE", 16), bench.policy_kwargs(bench.TWIN_Q_HEADS, 16)
+    assert twin_heads == {**default, "n_critics": 2}
     assert "state_net_arch" not in bench.policy_kwargs("SAC", 16)
 
 

@@ -138,9 +138,10 @@ def test_copy_critic_copies_hidden_layers_only(semdice, algo):
 
     init_from_semdice(model, semdice, copy_critic=True)
 
-    assert len(model.critic.q_networks) == semdice.critic.n_critics == 2
+    # SEMDICE's one default head fills both of SAC's.
+    assert (len(model.critic.q_networks), semdice.critic.n_critics) == (2, 1)
     for index, (q_net, fresh) in enumerate(zip(model.critic.q_networks, fresh_outputs, strict=True)):
-        source = semdice.critic.q_network_state_dict(index)
+        source = semdice.critic.q_network_state_dict(index % semdice.critic.n_critics)
         hidden = [i for i, layer in enumerate(q_net) if isinstance(layer, nn.Linear)][:-1]
         assert len(hidden) == 2
         for i in hidden:
@@ -148,9 +149,6 @@ def test_copy_critic_copies_hidden_layers_only(semdice, algo):
                 th.testing.assert_close(value, source[f"{i}.{key}"], atol=0, rtol=0)
         th.testing.assert_close(q_net[-1].weight, fresh, atol=0, rtol=0)
         assert not th.allclose(q_net[-1].weight, source[f"{len(q_net) - 1}.weight"])
-    # The heads differ, so each got its own.
-    first, second = (q_net[0].weight for q_net in model.critic.q_networks)
-    assert not th.equal(first, second)
     _assert_same_state(model.critic_target, model.critic)
     _assert_optimizer_holds(model.critic.optimizer, model.critic)
 

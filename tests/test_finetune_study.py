@@ -333,3 +333,23 @@ def test_a_model_with_semdices_default_networks_is_adopted(tmp_path):
     args = study.parse_args(["--domains", "walker", "--pretrained-dir", str(models), "--pretrain-steps", "0"])
     study.adopt_pretrained(args, tmp_path / "cache", [("walker", 0)])
     assert study.pretrained_path(tmp_path / "cache", "walker", 0).exists()
+
+
+def test_a_re_made_model_or_a_changed_default_gets_runs_of_its_own(tmp_path, monkeypatch):
+    models = tmp_path / "models"
+    models.mkdir()
+    model_path = models / "walker_semdice_seed0.zip"
+    SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=0).save(model_path)
+    adopting = study.parse_args(["--domains", "walker", "--pretrained-dir", str(models), "--pretrain-steps", "0"])
+    before = study.run_settings(adopting, [("walker", 0)])
+    assert set(before["pretrained_models"]) == {"walker_seed0"}
+    SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=1).save(model_path)
+    assert study.run_settings(adopting, [("walker", 0)])["pretrained_models"] != before["pretrained_models"]
+    with pytest.raises(SystemExit, match="has no walker_semdice_seed1.zip"):
+        study.run_settings(adopting, [("walker", 1)])
+
+    pretraining = study.parse_args(["--domains", "walker"])
+    defaults = study.run_settings(pretraining, [("walker", 0)])["semdice_defaults"]
+    assert defaults["SEMDICEPolicy"]["n_critics"] == 1
+    monkeypatch.setattr(study.benchmark_urlb, "semdice_defaults", lambda: {**defaults, "SEMDICE": {"knn_k": 99}})
+    assert study.run_settings(pretraining, [("walker", 0)])["semdice_defaults"] != defaults

@@ -111,8 +111,8 @@ def _ensemble_gradients(critic: EnsembleCritic) -> dict[str, th.Tensor]:
 
 
 CASES = {
-    "one head": dict(policy_kwargs=dict(n_critics=1)),
-    "twin heads": dict(),
+    "one head (the default)": dict(),
+    "twin heads": dict(policy_kwargs=dict(n_critics=2)),
     "three heads, p0, penalties, auto temperatures": dict(
         policy_kwargs=dict(n_critics=3),
         initial_state="p0",
@@ -168,7 +168,7 @@ def test_update_gives_the_losses_and_gradients_of_separate_heads(case):
 
 
 def test_heads_compute_sb3_critics_q_values():
-    model = SEMDICE("MultiInputPolicy", EpisodeMarkerEnv(dict_observations=True), policy_kwargs=ARCH, **FAST)
+    model = SEMDICE("MultiInputPolicy", EpisodeMarkerEnv(dict_observations=True), policy_kwargs={**ARCH, "n_critics": 2}, **FAST)
     sb3_critic = _sb3_critic(model)
     observations = {"marker": th.randn(7, 3), "scalar": th.randn(7, 1)}
     actions = th.rand(7, 2) * 2 - 1
@@ -233,6 +233,32 @@ def test_model_saved_with_sb3_critic_loads(tmp_path, n_critics):
             th.testing.assert_close(converted["state"][index][name], value, atol=0, rtol=0)
     # A model saved after the change loads as it was.
     assert SEMDICE.load(tmp_path / "new.zip").critic.optimizer.state_dict()["param_groups"] == saved["param_groups"]
+
+
+@pytest.mark.parametrize("sb3_layout", [False, True])
+def test_model_saved_while_two_heads_were_the_default_loads_with_two(tmp_path, sb3_layout):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "n_critics": 2}, **FAST).learn(50)
+    # Such a model's policy_kwargs never named n_critics: its two heads came from the default of the time.
+    del model.policy_kwargs["n_critics"]
+    model.save(tmp_path / "saved.zip")
+    if sb3_layout:
+        data, params, variables = load_from_zip_file(tmp_path / "saved.zip")
+        params["policy"] = _old_layout(params["policy"])
+        params["critic.optimizer"] = _old_optimizer_layout(params["critic.optimizer"], 2, len(model.critic.layers))
+        save_to_zip_file(tmp_path / "saved.zip", data=data, params=params, pytorch_variables=variables)
+    with open(tmp_path / "saved.zip", "rb") as file:
+        file.seek(0)
+        from_file = SEMDICE.load(file)
+    for loaded in (SEMDICE.load(tmp_path / "saved.zip"), from_file):
+        assert loaded.critic.n_critics == 2 and loaded.policy_kwargs["n_critics"] == 2
+        for key, value in model.policy.state_dict().items():
+            th.testing.assert_close(loaded.policy.state_dict()[key], value, atol=0, rtol=0, msg=key)
+    # policy_kwargs that name the head count are taken as they are.
+    assert SEMDICE.load(tmp_path / "saved.zip", custom_objects={"policy_kwargs": {**ARCH, "n_critics": 2}}).critic.n_critics == 2
+
+
+def test_one_q_head_is_the_default():
+    assert SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, **FAST).critic.n_critics == 1
 
 
 @pytest.mark.parametrize("n_critics", [1, 2, 3])

@@ -266,6 +266,10 @@ class SEMDICEPolicy(SACPolicy):
 
     Takes every argument of :class:`stable_baselines3.sac.policies.SACPolicy`, and:
 
+    :param n_critics: Number of Q heads (default 1). SEMDICE's Q target mu(s) + gamma nu(s') never
+        bootstraps on Q, so SAC's twin-Q minimum has no overestimation to guard against here: on the
+        tuning seeds one head scored as well as two (README, "How the defaults were chosen") and
+        trains 13-22 % faster. The hand-off fills both of SAC's heads from it.
     :param state_net_arch: Hidden layer sizes of ``nu_net`` and ``mu_net`` (default ``[256, 256]``,
         the paper's shape).
     :param actor_std: A fixed, state-independent standard deviation of the actor's Gaussian (before
@@ -292,7 +296,7 @@ class SEMDICEPolicy(SACPolicy):
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
+        n_critics: int = 1,
         share_features_extractor: bool = False,
         state_net_arch: list[int] | None = None,
         actor_std: float | str | None = "auto",

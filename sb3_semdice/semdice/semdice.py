@@ -22,6 +22,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import json_to_data
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor
 from torch.nn import functional as F
@@ -168,6 +169,33 @@ def _check_model_file(path: str | os.PathLike) -> str:
     return name
 
 
+def _with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any] | None) -> dict[str, Any] | None:
+    """
+    ``custom_objects`` plus the saved ``policy_kwargs`` with the number of Q heads that the saved weights hold, when
+    those ``policy_kwargs`` do not name it: a model saved while two heads were the default (before one head was
+    chosen) then loads with its two heads instead of failing on the weights' shapes.
+
+    :param source: The model zip, a path or a seekable file object (left where it was).
+    """
+    if custom_objects is not None and "policy_kwargs" in custom_objects:
+        return custom_objects
+    start = source.tell() if isinstance(source, io.IOBase) else None
+    try:
+        with zipfile.ZipFile(source) as archive:
+            policy_kwargs = json_to_data(archive.read("data").decode()).get("policy_kwargs") or {}
+            state = th.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
+    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, pickle.UnpicklingError, EOFError):
+        return custom_objects  # SB3's load reports what is wrong with the file
+    finally:
+        if start is not None:
+            source.seek(start)
+    stacked = state.get("critic.layers.0.weight")
+    n_critics = stacked.shape[0] if stacked is not None else len({key.split(".")[1] for key in state if key.startswith("critic.qf")})
+    if "n_critics" in policy_kwargs or n_critics == 0:
+        return custom_objects
+    return {**(custom_objects or {}), "policy_kwargs": {**policy_kwargs, "n_critics": n_critics}}
+
+
 def _gradient_penalty(state_function: StateFunction, features: th.Tensor, threshold: float) -> th.Tensor:
     """
     mean relu(||grad_x f(x)|| - threshold)^2 at random interpolations between batch features,
@@ -247,7 +275,7 @@ class SEMDICE(OffPolicyAlgorithm):
     Reward-free pre-training: it learns a single stationary stochastic policy whose discounted
     state occupancy has maximal entropy, from any replay data, and never reads the rewards.
     Each update takes one gradient step on the convex dual in the state functions nu and mu,
-    regresses twin Q networks to mu(s) + gamma nu(s'), and moves the actor towards actions of
+    regresses its Q network(s) to mu(s) + gamma nu(s'), and moves the actor towards actions of
     high correction ratio w(s, a).
 
     :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"``, ...).
@@ -846,10 +874,13 @@ class SEMDICE(OffPolicyAlgorithm):
     ) -> SelfSEMDICE:
         """
         SB3's ``load``, with a clear error naming the file when it is missing, truncated or corrupted,
-        lacks ``data`` or ``policy.pth``, or was saved by another algorithm (SAC, TD3, PPO, ...).
+        lacks ``data`` or ``policy.pth``, or was saved by another algorithm (SAC, TD3, PPO, ...). A model
+        whose ``policy_kwargs`` do not name ``n_critics`` loads with the number of Q heads its weights hold.
         Arguments as in :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
         """
         name = repr(path) if isinstance(path, io.IOBase) else _check_model_file(path)
+        if "policy_kwargs" not in kwargs:
+            custom_objects = _with_saved_head_count(path if isinstance(path, io.IOBase) else name, custom_objects)
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (pickle.UnpicklingError, EOFError) as error:

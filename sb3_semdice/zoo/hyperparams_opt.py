@@ -6,7 +6,7 @@ from typing import Any
 
 import optuna
 
-# Hidden width of the actor, the twin critic and the nu/mu state networks (two layers each).
+# Hidden width of the actor, the Q head(s) and the nu/mu state networks (two layers each).
 NET_WIDTHS = (64, 128, 256, 512)
 ENT_COEFS = ("auto", "0.001", "0.01", "0.1")
 
