@@ -444,11 +444,18 @@ def print_tables(report: dict) -> None:
         print("| SAC update | " + " | ".join(f"{row['sac_ms_per_update']:.2f}" for row in rows) + " |")
 
 
-def plot(report: dict, path: Path) -> None:
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend, imported only when a figure is drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot(report: dict, path: Path) -> None:
+    plt = _pyplot()
 
     results = report["results"]
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -474,10 +481,7 @@ def plot(report: dict, path: Path) -> None:
 
 
 def plot_cost_curve(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     curve, config = report["cost_curve"], report["config"]
     sweeps = (("vs_batch_size", "batch_size", "batch size"), ("vs_observation_size", "obs_size", "observation size"))
@@ -505,10 +509,7 @@ def plot_cost_curve(report: dict, path: Path) -> None:
 
 
 def plot_breakdown(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     rows, config = report["breakdown"], report["config"]
     fig, ax = plt.subplots(figsize=(7, 4))
