@@ -20,7 +20,10 @@ Four measurements (``--measure``, all by default):
   ``np.zeros`` and never written here, so the OS commits none of them.
 
 The arms are timed in alternating rounds within one process, so that machine load affects
-both alike; every table gives the median and the per-round range.
+both alike; every table gives the median and the per-round range. Every buffer holds
+``--prefill-batches`` batches of transitions before timing starts, and each table gives the
+expected share of distinct rows in a batch (drawn with replacement), since SEMDICE's k-NN
+searches only the distinct states.
 
     python scripts/bench_throughput.py --threads 1 --rounds 5 --steps 200   # the README's figures
     python scripts/bench_throughput.py --quick   # tiny sizes, written to the temp folder: does it run?
@@ -77,6 +80,10 @@ UPDATE_STEPS = {
 }
 OPTIMIZER_STEPS = "optimizer steps"
 REST = "sampling and the rest"
+# Batches per buffer before timing starts. A batch is drawn with replacement, and from a buffer barely larger than
+# itself a third of its rows would be copies; SEMDICE's k-NN searches only the distinct states, so it would look
+# cheaper than in a run. Eight batches leave 6 % copies, as a run has early on (fewer later).
+PREFILL_BATCHES = 8
 # Walker's action size, kept for every observation size so that only the observation size varies.
 CURVE_ACTION_SIZE = 6
 # dm-control's episode length, which sets how many episode starts a full SEMDICE buffer holds.
@@ -133,32 +140,44 @@ def policy_kwargs(name: str, hidden: int) -> dict:
     return kwargs
 
 
+def expected_distinct_fraction(batch_size: int, transitions: int) -> float:
+    """The expected share of distinct transitions in a batch drawn with replacement from ``transitions``."""
+    return transitions / batch_size * (1.0 - (1.0 - 1.0 / transitions) ** batch_size)
+
+
 def build(
-    name: str, env_id: str, hidden: int, batch_size: int, train_freq: int, gradient_steps: int, seed: int, device: str
+    name: str, env_id: str, hidden: int, batch_size: int, train_freq: int, gradient_steps: int, seed: int, device: str,
+    prefill_batches: int = PREFILL_BATCHES,
 ):
-    """One model per arm, warmed up past ``learning_starts`` so that every measured step updates."""
+    """
+    One model per arm, its buffer filled with ``prefill_batches`` batches of random-action transitions
+    and one update made, so that every measured step updates.
+    """
     model = ALGORITHMS.get(name, SEMDICE)(
         "MlpPolicy",
         gym.make(env_id),
         batch_size=batch_size,
-        learning_starts=batch_size,
+        learning_starts=prefill_batches * batch_size,
         train_freq=train_freq,
         gradient_steps=gradient_steps,
         policy_kwargs=policy_kwargs(name, hidden),
         seed=seed,
         device=device,
     )
-    model.learn(batch_size + 50)
+    model.learn(prefill_batches * batch_size + 1)
     return model
 
 
-def build_filled(name: str, obs_size: int, hidden: int, batch_size: int, seed: int, device: str):
+def build_filled(
+    name: str, obs_size: int, hidden: int, batch_size: int, seed: int, device: str, prefill_batches: int = PREFILL_BATCHES
+):
     """
-    A model whose buffer holds ``2 * batch_size`` transitions of :class:`GaussianObservationEnv`, after one update.
+    A model whose buffer holds ``prefill_batches * batch_size`` transitions of :class:`GaussianObservationEnv`, after
+    one update.
 
     :param batch_size: The largest batch size the model will be timed at.
     """
-    fill_steps = 2 * batch_size
+    fill_steps = prefill_batches * batch_size
     model = ALGORITHMS[name](
         "MlpPolicy",
         GaussianObservationEnv(obs_size),
@@ -217,7 +236,10 @@ def measure_breakdown(args: argparse.Namespace) -> list[dict]:
     rows = []
     updates = args.curve_updates * args.curve_rounds
     for batch_size in tqdm(args.batch_sizes, desc="breakdown"):
-        models = {name: build_filled(name, args.curve_batch_obs_size, args.hidden, batch_size, args.seed, args.device) for name in ALGORITHMS}
+        models = {
+            name: build_filled(name, args.curve_batch_obs_size, args.hidden, batch_size, args.seed, args.device, args.prefill_batches)
+            for name in ALGORITHMS
+        }
         for model in models.values():
             model.train(gradient_steps=1, batch_size=batch_size)  # warm-up at this size
         sac_ms = 1000 / updates_per_second(models["SAC"], batch_size, updates)
@@ -227,6 +249,7 @@ def measure_breakdown(args: argparse.Namespace) -> list[dict]:
         steps_ms = {label: 1000 * seconds / updates for label, seconds in totals.items()}
         steps_ms[REST] = semdice_ms - sum(steps_ms.values())
         rows.append(dict(batch_size=batch_size, obs_size=args.curve_batch_obs_size, updates=updates,
+                         distinct_fraction=expected_distinct_fraction(batch_size, args.prefill_batches * batch_size),
                          sac_ms_per_update=sac_ms, semdice_ms_per_update=semdice_ms, semdice_steps_ms=steps_ms))
     return rows
 
@@ -254,14 +277,18 @@ def measure_env_steps(args: argparse.Namespace) -> list[dict]:
     results = []
     for batch_size in args.batch_sizes:
         models = {
-            name: build(name, args.env, args.hidden, batch_size, args.train_freq, args.gradient_steps, args.seed, args.device)
+            name: build(
+                name, args.env, args.hidden, batch_size, args.train_freq, args.gradient_steps, args.seed, args.device,
+                args.prefill_batches,
+            )
             for name in ENV_STEP_ARMS
         }
         rates: dict[str, list[float]] = {name: [] for name in ENV_STEP_ARMS}
         for _ in tqdm(range(args.rounds), desc=f"batch {batch_size}"):
             for name, model in models.items():
                 rates[name].append(steps_per_second(model, args.steps))
-        results.append(dict(batch_size=batch_size, **compare(rates, "steps_per_second")))
+        distinct = expected_distinct_fraction(batch_size, args.prefill_batches * batch_size)
+        results.append(dict(batch_size=batch_size, distinct_fraction=distinct, **compare(rates, "steps_per_second")))
     return results
 
 
@@ -278,18 +305,26 @@ def measure_updates(models: dict[str, Any], batch_size: int, args: argparse.Name
 def measure_cost_curve(args: argparse.Namespace) -> dict:
     """Updates/s against the batch size at ``curve_batch_obs_size``, and against the observation size at ``curve_obs_batch_size``."""
     largest_batch_size = max(*args.curve_batch_sizes, args.curve_obs_batch_size)
+    transitions = args.prefill_batches * largest_batch_size
     vs_batch_size, vs_observation_size = [], []
     for obs_size in tqdm(sorted({*args.curve_obs_sizes, args.curve_batch_obs_size}), desc="cost curve"):
-        models = {name: build_filled(name, obs_size, args.hidden, largest_batch_size, args.seed, args.device) for name in ALGORITHMS}
+        models = {
+            name: build_filled(name, obs_size, args.hidden, largest_batch_size, args.seed, args.device, args.prefill_batches)
+            for name in ALGORITHMS
+        }
         if obs_size == args.curve_batch_obs_size:
             for batch_size in args.curve_batch_sizes:
-                vs_batch_size.append(dict(obs_size=obs_size, batch_size=batch_size, **measure_updates(models, batch_size, args)))
+                vs_batch_size.append(dict(obs_size=obs_size, batch_size=batch_size,
+                                          distinct_fraction=expected_distinct_fraction(batch_size, transitions),
+                                          **measure_updates(models, batch_size, args)))
         if obs_size in args.curve_obs_sizes:
             batch_size = args.curve_obs_batch_size
-            vs_observation_size.append(dict(obs_size=obs_size, batch_size=batch_size, **measure_updates(models, batch_size, args)))
+            vs_observation_size.append(dict(obs_size=obs_size, batch_size=batch_size,
+                                            distinct_fraction=expected_distinct_fraction(batch_size, transitions),
+                                            **measure_updates(models, batch_size, args)))
     return dict(
         action_size=CURVE_ACTION_SIZE,
-        buffer_transitions=2 * largest_batch_size,
+        buffer_transitions=transitions,
         updates_per_round=args.curve_updates,
         rounds=args.curve_rounds,
         vs_batch_size=vs_batch_size,
@@ -346,6 +381,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--curve-rounds", type=int, default=3)
     parser.add_argument("--memory-envs", nargs="+", default=["urlb/walker-walk-v0", "urlb/quadruped-walk-v0"])
     parser.add_argument("--memory-buffer-size", type=int, default=1_000_000)
+    parser.add_argument("--prefill-batches", type=int, default=PREFILL_BATCHES,
+                        help="batches of transitions in each buffer before timing (default: %(default)s)")
     parser.add_argument("--quick", action="store_true", help=f"tiny sizes, to check that the script runs; sets {sorted(QUICK)}")
     parser.add_argument("--threads", type=int, default=th.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
@@ -411,11 +448,11 @@ def print_tables(report: dict) -> None:
         print(f"\n{config['env']}, net [{config['hidden']}, {config['hidden']}], train_freq {config['train_freq']}, "
               f"gradient_steps {config['gradient_steps']}, {config['threads']} torch thread(s), "
               f"{config['rounds']} rounds of {config['steps']} steps (median; per-round range)")
-        print(f"| batch | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {TWIN_Q_HEADS} steps/s | its ratio to SAC |")
-        print("|---|---|---|---|---|---|")
+        print(f"| batch | distinct rows | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {TWIN_Q_HEADS} steps/s | its ratio to SAC |")
+        print("|---|---|---|---|---|---|---|")
         for row in report["results"]:
             print(
-                f"| {row['batch_size']} | {_median_and_range(row, 'steps_per_second', 'SAC')} | "
+                f"| {row['batch_size']} | {row['distinct_fraction']:.0%} | {_median_and_range(row, 'steps_per_second', 'SAC')} | "
                 f"{_median_and_range(row, 'steps_per_second', 'SEMDICE')} | {_ratio_and_range(row)} | "
                 f"{_median_and_range(row, 'steps_per_second', TWIN_Q_HEADS)} | {_ratio_and_range(row, 'twin_q_heads_')} |"
             )
@@ -424,11 +461,12 @@ def print_tables(report: dict) -> None:
         print(f"\nUpdates/s, net [{config['hidden']}, {config['hidden']}], action size {curve['action_size']}, "
               f"{config['threads']} torch thread(s), {curve['rounds']} rounds of {curve['updates_per_round']} updates "
               "(median; per-round range)")
-        print("| batch | obs size | SAC updates/s | SEMDICE updates/s | SEMDICE/SAC |")
-        print("|---|---|---|---|---|")
+        print("| batch | obs size | distinct rows | SAC updates/s | SEMDICE updates/s | SEMDICE/SAC |")
+        print("|---|---|---|---|---|---|")
         for row in curve["vs_batch_size"] + curve["vs_observation_size"]:
             print(
-                f"| {row['batch_size']} | {row['obs_size']} | {_median_and_range(row, 'updates_per_second', 'SAC')} | "
+                f"| {row['batch_size']} | {row['obs_size']} | {row['distinct_fraction']:.0%} | "
+                f"{_median_and_range(row, 'updates_per_second', 'SAC')} | "
                 f"{_median_and_range(row, 'updates_per_second', 'SEMDICE')} | {_ratio_and_range(row)} |"
             )
 

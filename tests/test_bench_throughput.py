@@ -19,6 +19,7 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
     assert (tmp_path / "throughput_curve.png").stat().st_size > 0
 
     (row,) = report["results"]
+    assert row["distinct_fraction"] == pytest.approx(bench.expected_distinct_fraction(32, bench.PREFILL_BATCHES * 32))
     assert set(row["steps_per_second"]) == {"SAC", "SEMDICE", bench.TWIN_Q_HEADS}
     rounds = report["config"]["rounds"]
     for prefix in ("", "twin_q_heads_"):
@@ -40,6 +41,13 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
     for memory in report["memory"]:
         assert memory["ratio"]["store_initial_observations_false"] == pytest.approx(1.0, abs=1e-3)
         assert memory["ratio"]["full"] <= 1.01
+
+
+def test_expected_distinct_fraction_matches_sampling(bench):
+    rng = bench.np.random.default_rng(0)
+    drawn = [len(set(rng.integers(0, 2048, size=256))) / 256 for _ in range(2000)]
+    assert bench.expected_distinct_fraction(256, 2048) == pytest.approx(float(bench.np.mean(drawn)), abs=2e-3)
+    assert bench.expected_distinct_fraction(1024, bench.PREFILL_BATCHES * 1024) == pytest.approx(0.94, abs=0.01)
 
 
 def test_twin_q_heads_arm_differs_from_the_default_only_in_its_head_count(bench):

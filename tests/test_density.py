@@ -5,6 +5,8 @@ import pytest
 import torch as th
 
 from sb3_semdice.common.density import (
+    _k_smallest,
+    _squared_knn,
     RunningMean,
     RunningRMS,
     RunningStd,
@@ -23,6 +25,42 @@ def test_knn_distances_match_brute_force():
     np.testing.assert_allclose(knn_distances(points, 4).numpy(), brute, atol=1e-10)
     # Chunked evaluation gives the same answer.
     np.testing.assert_allclose(knn_distances(points, 4, chunk_size=7).numpy(), brute, atol=1e-10)
+
+
+@pytest.mark.parametrize("columns", [50, 160, 256, 300, 2048])
+@pytest.mark.parametrize("k", [1, 6])
+def test_k_smallest_is_topk(columns, k):
+    # Lanes, the columns left over from them, ties and rows of inf: the same values as topk, in order.
+    generator = th.Generator().manual_seed(columns)
+    values = th.rand(20, columns, generator=generator)
+    values[:, :5] = values[:, :1]
+    values[3, 2:] = math.inf
+    values[4] = 0.5
+    smallest, found_columns = _k_smallest(values, k)
+    assert th.equal(smallest, th.topk(values, k, dim=1, largest=False).values)
+    assert th.equal(values.gather(1, found_columns), smallest)
+
+
+@pytest.mark.parametrize("rows", [40, 300])
+def test_search_among_distinct_points_matches_the_masked_search(rows):
+    # The CPU searches the distinct points, each counted as often as it occurs; a GPU masks the
+    # copies in the whole matrix. Both must give every row the same neighbours.
+    generator = th.Generator().manual_seed(rows)
+    pool = th.randn(rows // 2, 3, generator=generator)
+    points = pool[th.randint(rows // 2, (rows,), generator=generator)]
+    points = th.cat([points, pool[:1].repeat(5, 1)])  # one point with many copies
+    distances = knn_distances(points, 6, exclude_duplicates=True)
+    centred = points - points.mean(dim=0)
+    masked = _squared_knn(centred, None, 6, chunk_size=64, exclude_duplicates=True).clamp_min(0).sqrt()
+    th.testing.assert_close(distances, masked)
+    np.testing.assert_allclose(knn_distances(points, 6, exclude_duplicates=True, chunk_size=7).numpy(), distances.numpy())
+
+
+def test_points_with_fewer_distinct_others_than_k_get_the_largest_distance():
+    points = th.tensor([[0.0], [0.0], [0.0], [1.0], [3.0]])
+    # The three copies of 0 have two other points, at 1 and 3, and need k=3: the third is the largest distance found.
+    expected = th.tensor([[1.0, 3.0, 3.0]] * 3 + [[1.0, 1.0, 1.0], [2.0, 3.0, 3.0]])
+    np.testing.assert_allclose(knn_distances(points, 3, exclude_duplicates=True).numpy(), expected.numpy())
 
 
 def test_knn_distances_to_a_reference_set_keep_the_nearest():

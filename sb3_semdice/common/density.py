@@ -1,8 +1,8 @@
 """
 Particle (k-nearest-neighbour) density and entropy estimates, batched in torch.
 
-Distances come from ``torch.cdist``, which uses a matrix product for large batches and
-never materialises the B x B x dim difference tensor.
+Distances come from one matrix product of augmented rows (``torch.cdist``'s own formulation),
+which never materialises the B x B x dim difference tensor.
 """
 
 from __future__ import annotations
@@ -34,6 +34,108 @@ def row_keys(points: th.Tensor) -> th.Tensor:
     return points.to(th.float64) @ _key_projection(points.shape[1], points.device)
 
 
+def _squared_distances(points: th.Tensor, reference: th.Tensor) -> th.Tensor:
+    """
+    |p|^2 + |r|^2 - 2 p.r for every pair, shape [N, M], from one matrix product of augmented rows
+    (``cdist``'s own formulation), left unclamped: rounding can leave it slightly negative. The
+    search ranks these, so the clamp and the square root run on the k kept per row, not on all M.
+    """
+    point_norms = points.pow(2).sum(dim=1, keepdim=True)
+    reference_norms = reference.pow(2).sum(dim=1, keepdim=True)
+    left = th.cat([points * -2.0, point_norms, th.ones_like(point_norms)], dim=1)
+    right = th.cat([reference, th.ones_like(reference_norms), reference_norms], dim=1)
+    return left @ right.T
+
+
+def _k_smallest(values: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The ``k`` smallest entries of each row, ascending, and their columns: ``topk``'s answer, found
+    faster. The columns are dealt into ``lanes`` interleaved lanes and only the k lanes with the
+    smallest minima are searched, with the columns the grouping leaves over: an entry among a row's
+    k smallest lies in one of those, since a lane left out has k chosen lanes whose minima are no
+    larger than its own. On a CPU ``topk`` partially sorts rows of at least 64 k entries and runs a
+    selection about four times dearer per entry on shorter ones; the lanes keep the first search
+    in the cheap regime on long rows, and split short rows into two short searches.
+    """
+    rows, columns = values.shape
+    partial_sort_length = 64 * k
+    if columns < partial_sort_length:
+        lanes = max(k, 2 ** round(math.log2(math.sqrt(columns * k))))
+        fewest_groups = 4  # below, two short searches and the bookkeeping cost more than one
+    else:
+        lanes = 2 ** math.ceil(math.log2(partial_sort_length))
+        fewest_groups = 2
+    groups = columns // lanes
+    if groups < fewest_groups:
+        smallest = th.topk(values, k, dim=1, largest=False)
+        return smallest.values, smallest.indices
+    grouped = values[:, : groups * lanes].view(rows, groups, lanes)
+    chosen_lanes = th.topk(grouped.amin(dim=1), k, dim=1, largest=False, sorted=False).indices
+    offsets = th.arange(0, groups * lanes, lanes, device=values.device)
+    leftover = th.arange(groups * lanes, columns, device=values.device).expand(rows, -1)
+    candidates = th.cat([(chosen_lanes[:, None, :] + offsets[None, :, None]).view(rows, groups * k), leftover], dim=1)
+    smallest = th.topk(values.gather(1, candidates), k, dim=1, largest=False)
+    return smallest.values, candidates.gather(1, smallest.indices)
+
+
+def _k_smallest_with_multiplicity(squared: th.Tensor, multiplicity: th.Tensor, k: int) -> th.Tensor:
+    """
+    The ``k`` smallest entries of each row, ascending, when column j stands for ``multiplicity[j]``
+    equal columns: the searched points are the sample's distinct ones and their copies repeat
+    them. Rows with fewer than ``k`` entries in all get ``inf`` for the missing ones.
+    """
+    values, columns = _k_smallest(squared, min(k, squared.shape[1]))
+    # Position t of the answer is the first of the sorted entries whose running count exceeds t.
+    running_count = multiplicity[columns].cumsum(dim=1)
+    positions = th.arange(k, device=squared.device).expand(squared.shape[0], k).contiguous()
+    picks = th.searchsorted(running_count, positions, right=True)
+    padded = th.cat([values, values.new_full((values.shape[0], 1), math.inf)], dim=1)
+    return padded.gather(1, picks)
+
+
+def _squared_knn_among_distinct(points: th.Tensor, k: int, chunk_size: int) -> th.Tensor:
+    """
+    Squared distances from each point to its ``k`` nearest neighbours among the other points, its
+    copies excluded, searched among the distinct points only, each counted as often as it occurs.
+    The shapes depend on the data (``unique``), which costs nothing on a CPU and would synchronise
+    a GPU; a batch drawn with replacement often holds copies, and each one removed shrinks both
+    sides of the search.
+    """
+    _, inverse, counts = th.unique(row_keys(points), return_inverse=True, return_counts=True)
+    n_distinct = counts.numel()
+    representative = th.empty(n_distinct, dtype=th.long, device=points.device)
+    representative.scatter_(0, inverse, th.arange(points.shape[0], device=points.device))
+    distinct = points[representative]
+    chunks = []
+    for start in range(0, n_distinct, chunk_size):
+        squared = _squared_distances(distinct[start : start + chunk_size], distinct)
+        squared.diagonal(offset=start).fill_(math.inf)  # a point and its copies are not its neighbours
+        if n_distinct == points.shape[0]:
+            chunks.append(_k_smallest(squared, k)[0])
+        else:
+            chunks.append(_k_smallest_with_multiplicity(squared, counts, k))
+    return th.cat(chunks)[inverse]
+
+
+def _squared_knn(points: th.Tensor, reference: th.Tensor | None, k: int, chunk_size: int, exclude_duplicates: bool) -> th.Tensor:
+    """
+    Squared distances to the ``k`` nearest neighbours by masking the whole distance matrix: with
+    ``reference=None`` each point's own entry, or with ``exclude_duplicates`` every copy's, found
+    by comparing row keys. No shape depends on the data, so a GPU never waits on the host.
+    """
+    keys = row_keys(points) if exclude_duplicates else None
+    chunks = []
+    for start in range(0, points.shape[0], chunk_size):
+        squared = _squared_distances(points[start : start + chunk_size], points if reference is None else reference)
+        if keys is not None:
+            # In place: the distance matrix is ours, and a second B x B matrix would cost as much as the search.
+            squared.masked_fill_(keys[start : start + chunk_size, None] == keys[None, :], math.inf)
+        elif reference is None:
+            squared.diagonal(offset=start).fill_(math.inf)
+        chunks.append(_k_smallest(squared, k)[0])
+    return th.cat(chunks)
+
+
 def knn_distances(
     points: th.Tensor,
     k: int,
@@ -44,43 +146,37 @@ def knn_distances(
     """
     Euclidean distances from each point to its ``k`` nearest neighbours.
 
-    The points are centred first: ``cdist``'s matrix-product path computes |x|^2 + |y|^2 - 2 x.y,
-    which cancels catastrophically when the data sit far from the origin.
+    The points are centred first: the matrix-product form of the distances, |x|^2 + |y|^2 - 2 x.y,
+    cancels catastrophically when the data sit far from the origin.
 
     :param points: Query points, shape [N, dim].
     :param k: Number of neighbours.
     :param reference: Points to search among, shape [M, dim]. ``None`` searches among
         ``points`` themselves and excludes each point's zero distance to itself.
-    :param chunk_size: Query rows per ``cdist`` call, which bounds memory at chunk_size x M.
+    :param chunk_size: Query rows per distance matrix, which bounds memory at chunk_size x M.
     :param exclude_duplicates: Only without ``reference``: exact copies of a point are not its
         neighbours either. A batch sampled with replacement holds copies, and their zero distance
         would make the density at each copy infinite. A point with fewer than ``k`` distinct others
         gets the largest distance in the sample for the missing neighbours.
     :return: Distances sorted ascending, shape [N, k].
     """
-    leave_one_out = reference is None
-    if exclude_duplicates and not leave_one_out:
+    searched = points if reference is None else reference
+    if exclude_duplicates and reference is not None:
         raise ValueError("exclude_duplicates applies to a search among the points themselves (reference=None).")
-    reference = points if reference is None else reference
-    needed = k + 1 if leave_one_out and not exclude_duplicates else k
-    if reference.shape[0] < k + int(leave_one_out):
-        raise ValueError(f"k={k} nearest neighbours need at least {k + int(leave_one_out)} points, got {reference.shape[0]}.")
-    centre = reference.mean(dim=0)
-    points, reference = points - centre, reference - centre
-    keys = row_keys(points) if exclude_duplicates else None
-    chunks = []
-    for start in range(0, points.shape[0], chunk_size):
-        distances = th.cdist(points[start : start + chunk_size], reference)
-        if keys is not None:
-            # In place: cdist's result is ours, and a second B x B matrix would cost as much as the search.
-            distances.masked_fill_(keys[start : start + chunk_size, None] == keys[None, :], math.inf)
-        chunks.append(th.topk(distances, needed, dim=1, largest=False).values)
-    nearest = th.cat(chunks)
+    if searched.shape[0] < k + int(reference is None):
+        raise ValueError(f"k={k} nearest neighbours need at least {k + int(reference is None)} points, got {searched.shape[0]}.")
+    centre = searched.mean(dim=0)
+    points = points - centre
+    reference = None if reference is None else reference - centre
+    if exclude_duplicates and points.device.type == "cpu":
+        squared = _squared_knn_among_distinct(points, k, chunk_size)
+    else:
+        squared = _squared_knn(points, reference, k, chunk_size, exclude_duplicates)
+    nearest = squared.clamp_min_(0.0).sqrt_()
     if exclude_duplicates:
         missing = th.isinf(nearest)
         return th.where(missing, nearest.masked_fill(missing, 0.0).max(), nearest)
-    # The query itself is its own nearest neighbour at distance 0 (or ties with a duplicate, also 0).
-    return nearest[:, 1:] if leave_one_out else nearest
+    return nearest
 
 
 def knn_log_density(mean_distances: th.Tensor, dim: th.Tensor | float, scale: th.Tensor | float = 1.0, shift: float = 1e-6) -> th.Tensor:
@@ -120,10 +216,15 @@ def kozachenko_leonenko_log_density(kth_distances: th.Tensor, dim: int, k: int, 
     :param n: Sample size the neighbours were found in.
     :return: The log-densities, shape [N].
     """
+    return _kozachenko_leonenko_constant(dim, k, n) - dim * th.log(kth_distances.clamp(min=th.finfo(kth_distances.dtype).tiny))
+
+
+@functools.cache
+def _kozachenko_leonenko_constant(dim: int, k: int, n: int) -> float:
+    """psi(k) - psi(n) - log V_dim; cached, as the update asks for the same one at every step."""
     digamma = th.special.digamma
     constant = digamma(th.tensor(float(k), dtype=th.float64)) - digamma(th.tensor(float(n), dtype=th.float64))
-    constant = float(constant) - log_unit_ball_volume(dim)
-    return constant - dim * th.log(kth_distances.clamp(min=th.finfo(kth_distances.dtype).tiny))
+    return float(constant) - log_unit_ball_volume(dim)
 
 
 def kozachenko_leonenko_entropy(points: th.Tensor, k: int = 12) -> float:

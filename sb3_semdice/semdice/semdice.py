@@ -765,13 +765,12 @@ class SEMDICE(OffPolicyAlgorithm):
         Take every loss's gradient, then, before any optimizer steps, raise if one of the ``inputs``
         (the batch's arrays, summed, and the dual's parts), a loss or a gradient is NaN or infinite,
         naming the first such term. The losses' graphs are disjoint (each reads the others' outputs
-        detached), so one backward each gives each optimizer its own gradient.
+        detached), so one backward pass over all of them gives each optimizer its own gradient.
         """
         optimizers = self._named_optimizers()
         for optimizer in optimizers.values():
             optimizer.zero_grad()
-        for loss in losses.values():
-            loss.backward()
+        th.autograd.backward(list(losses.values()))
         checked = {**inputs, **losses}
         names = [_TERMS[name] for name in checked] + [f"gradient of the {name}" for name in optimizers]
         values = th.stack([*checked.values(), *(_gradient_norm(optimizer) for optimizer in optimizers.values())]).detach()
