@@ -6,6 +6,7 @@ import torch as th
 
 from sb3_semdice.common.density import (
     _k_smallest,
+    _lane_width,
     _squared_knn,
     RunningMean,
     RunningRMS,
@@ -39,6 +40,13 @@ def test_k_smallest_is_topk(columns, k):
     smallest, found_columns = _k_smallest(values, k)
     assert th.equal(smallest, th.topk(values, k, dim=1, largest=False).values)
     assert th.equal(values.gather(1, found_columns), smallest)
+
+
+def test_lanes_are_used_where_cpu_topk_is_dear():
+    # Short rows (below 64 k) and long ones both get lanes; rows too short for two searches, or of exactly one
+    # partial-sort length, do not. The sizes of test_k_smallest_is_topk cover both kinds and both lane rules.
+    assert [_lane_width(columns, 6) for columns in (50, 160, 256, 300, 512, 1024, 2048)] == [None, 32, 32, 32, None, 512, 512]
+    assert _lane_width(2048, 1) == 64
 
 
 @pytest.mark.parametrize("rows", [40, 300])

@@ -47,17 +47,13 @@ def _squared_distances(points: th.Tensor, reference: th.Tensor) -> th.Tensor:
     return left @ right.T
 
 
-def _k_smallest(values: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+def _lane_width(columns: int, k: int) -> int | None:
     """
-    The ``k`` smallest entries of each row, ascending, and their columns: ``topk``'s answer, found
-    faster. The columns are dealt into ``lanes`` interleaved lanes and only the k lanes with the
-    smallest minima are searched, with the columns the grouping leaves over: an entry among a row's
-    k smallest lies in one of those, since a lane left out has k chosen lanes whose minima are no
-    larger than its own. On a CPU ``topk`` partially sorts rows of at least 64 k entries and runs a
-    selection about four times dearer per entry on shorter ones; the lanes keep the first search
-    in the cheap regime on long rows, and split short rows into two short searches.
+    The lane width at which :func:`_k_smallest` beats CPU ``topk`` on rows of ``columns`` entries, or
+    ``None`` where it does not. ``topk`` partially sorts rows of at least 64 k entries and runs a
+    selection about four times dearer per entry on shorter ones: lanes keep the first search in the
+    cheap regime on long rows, and split short rows into two short searches.
     """
-    rows, columns = values.shape
     partial_sort_length = 64 * k
     if columns < partial_sort_length:
         lanes = max(k, 2 ** round(math.log2(math.sqrt(columns * k))))
@@ -65,10 +61,24 @@ def _k_smallest(values: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
     else:
         lanes = 2 ** math.ceil(math.log2(partial_sort_length))
         fewest_groups = 2
-    groups = columns // lanes
-    if groups < fewest_groups:
+    return lanes if columns // lanes >= fewest_groups else None
+
+
+def _k_smallest(values: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The ``k`` smallest entries of each row, ascending, and their columns: ``topk``'s answer, found
+    faster on a CPU. The columns are dealt into interleaved lanes and only the k lanes with the
+    smallest minima are searched, with the columns the grouping leaves over: an entry among a row's
+    k smallest lies in one of those, since a lane left out has k chosen lanes whose minima are no
+    larger than its own. A GPU's ``topk`` has no costly regime, and there the lanes' extra kernels
+    would only add launches.
+    """
+    rows, columns = values.shape
+    lanes = _lane_width(columns, k) if values.device.type == "cpu" else None
+    if lanes is None:
         smallest = th.topk(values, k, dim=1, largest=False)
         return smallest.values, smallest.indices
+    groups = columns // lanes
     grouped = values[:, : groups * lanes].view(rows, groups, lanes)
     chosen_lanes = th.topk(grouped.amin(dim=1), k, dim=1, largest=False, sorted=False).indices
     offsets = th.arange(0, groups * lanes, lanes, device=values.device)
