@@ -23,9 +23,9 @@ The arms are timed in alternating rounds within one process, so that machine loa
 both alike; every table gives the median and the per-round range. Every buffer holds
 ``--prefill-batches`` batches of transitions before timing starts, and each table gives the
 expected share of distinct rows in a batch (drawn with replacement), since SEMDICE's k-NN
-searches only the distinct states.
+searches once per distinct state.
 
-    python scripts/bench_throughput.py --threads 1 --rounds 5 --steps 200   # the README's figures
+    python scripts/bench_throughput.py --threads 1 --rounds 15 --steps 200 --curve-rounds 5   # the README's figures
     python scripts/bench_throughput.py --quick   # tiny sizes, written to the temp folder: does it run?
     # URLB scale on a GPU: both at hidden 256, then SAC's URLB size [1024, 1024] beside it
     python scripts/bench_throughput.py --device cuda --measure env-steps cost-curve breakdown --batch-sizes 1024 --out benchmarks/throughput_gpu.json
@@ -81,7 +81,7 @@ UPDATE_STEPS = {
 OPTIMIZER_STEPS = "optimizer steps"
 REST = "sampling and the rest"
 # Batches per buffer before timing starts. A batch is drawn with replacement, and from a buffer barely larger than
-# itself a third of its rows would be copies; SEMDICE's k-NN searches only the distinct states, so it would look
+# itself a third of its rows would be copies; SEMDICE's k-NN searches once per distinct state, so it would look
 # cheaper than in a run. Eight batches leave 6 % copies, as a run has early on (fewer later).
 PREFILL_BATCHES = 8
 # Walker's action size, kept for every observation size so that only the observation size varies.

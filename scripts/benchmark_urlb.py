@@ -50,6 +50,7 @@ import numbers
 import os
 import sys
 import time
+import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -277,7 +278,11 @@ def run_one(
         for i, step in enumerate(steps):
             if i > 0:
                 start = time.perf_counter()
-                model.learn(chunk, callback=train_stats, reset_num_timesteps=i == 1)
+                with warnings.catch_warnings():
+                    if args.steps > model.learning_starts:
+                        # A chunk may end inside the warm-up; SEMDICE's warning is for a run that never updates.
+                        warnings.filterwarnings("ignore", message="total_timesteps=.*before any update", category=UserWarning)
+                    model.learn(chunk, callback=train_stats, reset_num_timesteps=i == 1)
                 train_seconds += time.perf_counter() - start
                 progress.update(chunk)
                 history.append({"step": step, **train_stats.pop()})

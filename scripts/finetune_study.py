@@ -260,7 +260,8 @@ def run_settings(args: argparse.Namespace, pretrained: list[tuple[str, int]]) ->
     """
     What every run's result depends on, hashed into the cache folder's name. Besides the flags, that is
     each adopted model's content, or (when the study pre-trains) SEMDICE's class defaults: a re-made model
-    or a changed default must not reuse the runs of the old one.
+    or a changed default must not reuse the runs of the old one. The folder the models lie in is not part
+    of it, so models moved elsewhere keep their runs.
 
     :param pretrained: the (domain, seed) pairs whose model the grid fine-tunes
     """
@@ -268,8 +269,6 @@ def run_settings(args: argparse.Namespace, pretrained: list[tuple[str, int]]) ->
     if args.pretrained_dir is None:
         settings["semdice_defaults"] = benchmark_urlb.semdice_defaults()
         return settings
-    # Absolute in the fingerprint, relative to the repository in the JSON.
-    settings["pretrained_dir"] = str(args.pretrained_dir.resolve())
     settings["pretrained_models"] = {
         f"{domain}_seed{seed}": hashlib.sha1(pretrained_source(args, domain, seed).read_bytes()).hexdigest()[:12]
         for domain, seed in pretrained

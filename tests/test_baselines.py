@@ -219,6 +219,20 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     assert redone == [("walker", "semdice", 0)]
 
 
+@pytest.mark.parametrize("learning_starts, warns", [(150, False), (200, True)])
+def test_benchmark_warns_only_of_a_run_that_never_updates(tmp_path, recwarn, learning_starts, warns):
+    # Two chunks of 100 steps: the first ends inside the warm-up either way, and only a run whose last
+    # step does too is worth SEMDICE's warning.
+    _load_benchmark_script().main([
+        "--steps", "200", "--eval-points", "2", "--seeds", "0", "--domains", "walker", "--methods", "semdice",
+        "--n-states", "50", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", str(learning_starts),
+        "--semdice-kwargs", json.dumps({"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}),
+        "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"), "--cache", str(tmp_path / "runs.json"),
+        "--no-progress",
+    ])  # fmt: skip
+    assert any("before any update" in str(warning.message) for warning in recwarn) == warns
+
+
 def test_benchmark_processes_can_share_one_cache(tmp_path):
     benchmark = _load_benchmark_script()
     cache = tmp_path / "runs.json"

@@ -6,7 +6,6 @@ import torch as th
 
 from sb3_semdice.common.density import (
     _k_smallest,
-    _lane_width,
     _squared_knn,
     RunningMean,
     RunningRMS,
@@ -28,31 +27,37 @@ def test_knn_distances_match_brute_force():
     np.testing.assert_allclose(knn_distances(points, 4, chunk_size=7).numpy(), brute, atol=1e-10)
 
 
-@pytest.mark.parametrize("columns", [50, 160, 256, 300, 2048])
-@pytest.mark.parametrize("k", [1, 6])
-def test_k_smallest_is_topk(columns, k):
-    # Lanes, the columns left over from them, ties and rows of inf: the same values as topk, in order.
+@pytest.mark.parametrize(
+    "columns, k",
+    # numpy's partition below 2048 columns; lanes from 2048 on, with columns left over (2100), and topk
+    # where a row holds fewer than two lanes of 64 k (k = 20).
+    [(7, 1), (7, 6), (50, 6), (256, 1), (256, 6), (1024, 6), (2048, 1), (2048, 6), (2100, 6), (2048, 20)],
+)
+@pytest.mark.parametrize("dtype", [th.float32, th.float64])
+def test_k_smallest_is_topk(columns, k, dtype):
+    # Ties and rows of inf included: the same floats as topk, in order.
     generator = th.Generator().manual_seed(columns)
-    values = th.rand(20, columns, generator=generator)
+    values = th.rand(20, columns, generator=generator, dtype=dtype)
     values[:, :5] = values[:, :1]
     values[3, 2:] = math.inf
     values[4] = 0.5
-    smallest, found_columns = _k_smallest(values, k)
-    assert th.equal(smallest, th.topk(values, k, dim=1, largest=False).values)
-    assert th.equal(values.gather(1, found_columns), smallest)
+    expected = th.topk(values, k, dim=1, largest=False).values
+    assert th.equal(_k_smallest(values.clone(), k), expected)
 
 
-def test_lanes_are_used_where_cpu_topk_is_dear():
-    # Short rows (below 64 k) and long ones both get lanes; rows too short for two searches, or of exactly one
-    # partial-sort length, do not. The sizes of test_k_smallest_is_topk cover both kinds and both lane rules.
-    assert [_lane_width(columns, 6) for columns in (50, 160, 256, 300, 512, 1024, 2048)] == [None, 32, 32, 32, None, 512, 512]
-    assert _lane_width(2048, 1) == 64
+def test_k_smallest_keeps_topk_where_numpy_cannot_serve():
+    # A matrix autograd tracks, and a dtype numpy lacks, take topk: the gradient still flows.
+    values = th.rand(4, 30, generator=th.Generator().manual_seed(1), requires_grad=True)
+    _k_smallest(values, 3).sum().backward()
+    assert values.grad.sum() == 12
+    half = th.rand(4, 30, generator=th.Generator().manual_seed(2)).to(th.bfloat16)
+    assert th.equal(_k_smallest(half, 3), th.topk(half, 3, dim=1, largest=False).values)
 
 
 @pytest.mark.parametrize("rows", [40, 300])
 def test_search_among_distinct_points_matches_the_masked_search(rows):
-    # The CPU searches the distinct points, each counted as often as it occurs; a GPU masks the
-    # copies in the whole matrix. Both must give every row the same neighbours.
+    # The CPU searches once per distinct point and masks only that point's copies; a GPU masks the
+    # copies in the whole matrix by comparing keys. Both must give every row the same neighbours.
     generator = th.Generator().manual_seed(rows)
     pool = th.randn(rows // 2, 3, generator=generator)
     points = pool[th.randint(rows // 2, (rows,), generator=generator)]

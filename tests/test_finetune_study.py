@@ -340,9 +340,17 @@ def test_a_re_made_model_or_a_changed_default_gets_runs_of_its_own(tmp_path, mon
     models.mkdir()
     model_path = models / "walker_semdice_seed0.zip"
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=0).save(model_path)
-    adopting = study.parse_args(["--domains", "walker", "--pretrained-dir", str(models), "--pretrain-steps", "0"])
+
+    def adopting_from(folder):
+        return study.parse_args(["--domains", "walker", "--pretrained-dir", str(folder), "--pretrain-steps", "0"])
+
+    adopting = adopting_from(models)
     before = study.run_settings(adopting, [("walker", 0)])
     assert set(before["pretrained_models"]) == {"walker_seed0"}
+    # The same models in another folder keep their runs.
+    models.rename(tmp_path / "moved")
+    assert study.run_settings(adopting_from(tmp_path / "moved"), [("walker", 0)]) == before
+    (tmp_path / "moved").rename(models)
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=1).save(model_path)
     assert study.run_settings(adopting, [("walker", 0)])["pretrained_models"] != before["pretrained_models"]
     with pytest.raises(SystemExit, match="has no walker_semdice_seed1.zip"):

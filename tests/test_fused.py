@@ -280,3 +280,28 @@ def test_adam_steps_with_fused_kernels_unless_told_otherwise():
         assert optimizer.defaults["fused"] is True  # torch >= 2.4, as CI's
     chosen = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "optimizer_kwargs": {"foreach": False}}, **FAST)
     assert chosen.critic.optimizer.defaults["foreach"] is False and not chosen.critic.optimizer.defaults["fused"]
+
+
+class ModeRecordingExtractor(LinearExtractor):
+    """An extractor with a ``train`` of its own, which records each mode it is put in."""
+
+    def __init__(self, observation_space: spaces.Box):
+        super().__init__(observation_space)
+        self.modes: list[bool] = []
+
+    def train(self, mode: bool = True) -> "ModeRecordingExtractor":
+        self.modes.append(mode)
+        return super().train(mode)
+
+
+def test_set_training_mode_sets_every_module_as_train_does():
+    kwargs = {**ARCH, "features_extractor_class": ModeRecordingExtractor, "share_features_extractor": False}
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=kwargs, **FAST)
+    extractors = [module for module in model.policy.modules() if isinstance(module, ModeRecordingExtractor)]
+    assert len(extractors) == 4  # the actor's, the critic's, nu's and mu's
+    for mode in (False, True, False):
+        model.policy.set_training_mode(mode)
+        assert all(module.training is mode for module in model.policy.modules())
+    assert all(extractor.modes[-3:] == [False, True, False] for extractor in extractors)
+    with pytest.raises(ValueError, match="takes a bool"):
+        model.policy.set_training_mode("eval")

@@ -47,83 +47,72 @@ def _squared_distances(points: th.Tensor, reference: th.Tensor) -> th.Tensor:
     return left @ right.T
 
 
-def _lane_width(columns: int, k: int) -> int | None:
-    """
-    The lane width at which :func:`_k_smallest` beats CPU ``topk`` on rows of ``columns`` entries, or
-    ``None`` where it does not. ``topk`` partially sorts rows of at least 64 k entries and runs a
-    selection about four times dearer per entry on shorter ones: lanes keep the first search in the
-    cheap regime on long rows, and split short rows into two short searches.
-    """
-    partial_sort_length = 64 * k
-    if columns < partial_sort_length:
-        lanes = max(k, 2 ** round(math.log2(math.sqrt(columns * k))))
-        fewest_groups = 4  # below, two short searches and the bookkeeping cost more than one
-    else:
-        lanes = 2 ** math.ceil(math.log2(partial_sort_length))
-        fewest_groups = 2
-    return lanes if columns // lanes >= fewest_groups else None
+# From rows this long on, lanes with topk's partial sort (:func:`_k_smallest_in_lanes`) beat numpy's partition
+# on a CPU: 22 ms against 36 on a 4096 x 4096 matrix, a tie at 2048, and slower below.
+_LANES_FROM_COLUMNS = 2048
 
 
-def _k_smallest(values: th.Tensor, k: int) -> tuple[th.Tensor, th.Tensor]:
+def _k_smallest(values: th.Tensor, k: int) -> th.Tensor:
     """
-    The ``k`` smallest entries of each row, ascending, and their columns: ``topk``'s answer, found
-    faster on a CPU. The columns are dealt into interleaved lanes and only the k lanes with the
-    smallest minima are searched, with the columns the grouping leaves over: an entry among a row's
-    k smallest lies in one of those, since a lane left out has k chosen lanes whose minima are no
-    larger than its own. A GPU's ``topk`` has no costly regime, and there the lanes' extra kernels
-    would only add launches.
+    The ``k`` smallest entries of each row, ascending; ``values`` may be reordered within its rows.
+
+    On a CPU numpy's introselect partitions each row in place, then only the ``k`` kept are sorted:
+    the same floats as ``topk``'s, in a quarter of its time on rows of 256 entries and half on rows of
+    1024, where ``topk`` pays per row for a heap or a partial sort. Rows of ``_LANES_FROM_COLUMNS`` or
+    more search lanes instead. A GPU's ``topk``, a dtype numpy lacks, or a matrix autograd tracks keep
+    ``topk``.
+    """
+    if values.device.type != "cpu" or values.dtype not in (th.float32, th.float64) or values.requires_grad:
+        return th.topk(values, k, dim=1, largest=False).values
+    if values.shape[1] >= _LANES_FROM_COLUMNS:
+        return _k_smallest_in_lanes(values, k)
+    array = values.numpy()
+    array.partition(k - 1, axis=1)
+    return th.from_numpy(array[:, :k]).sort(dim=1).values
+
+
+def _k_smallest_in_lanes(values: th.Tensor, k: int) -> th.Tensor:
+    """
+    The ``k`` smallest entries of each long row, ascending, as ``topk`` finds them but faster on a CPU.
+    The columns are dealt into interleaved lanes, as many as ``topk``'s partial sort needs (64 k), and
+    only the k lanes with the smallest minima are searched, with the columns the grouping leaves over:
+    an entry among a row's k smallest lies in one of those, since a lane left out has k chosen lanes
+    whose minima are no larger than its own.
     """
     rows, columns = values.shape
-    lanes = _lane_width(columns, k) if values.device.type == "cpu" else None
-    if lanes is None:
-        smallest = th.topk(values, k, dim=1, largest=False)
-        return smallest.values, smallest.indices
+    lanes = 2 ** math.ceil(math.log2(64 * k))
     groups = columns // lanes
+    if groups < 2:
+        return th.topk(values, k, dim=1, largest=False).values
     grouped = values[:, : groups * lanes].view(rows, groups, lanes)
     chosen_lanes = th.topk(grouped.amin(dim=1), k, dim=1, largest=False, sorted=False).indices
     offsets = th.arange(0, groups * lanes, lanes, device=values.device)
-    leftover = th.arange(groups * lanes, columns, device=values.device).expand(rows, -1)
-    candidates = th.cat([(chosen_lanes[:, None, :] + offsets[None, :, None]).view(rows, groups * k), leftover], dim=1)
-    smallest = th.topk(values.gather(1, candidates), k, dim=1, largest=False)
-    return smallest.values, candidates.gather(1, smallest.indices)
-
-
-def _k_smallest_with_multiplicity(squared: th.Tensor, multiplicity: th.Tensor, k: int) -> th.Tensor:
-    """
-    The ``k`` smallest entries of each row, ascending, when column j stands for ``multiplicity[j]``
-    equal columns: the searched points are the sample's distinct ones and their copies repeat
-    them. Rows with fewer than ``k`` entries in all get ``inf`` for the missing ones.
-    """
-    values, columns = _k_smallest(squared, min(k, squared.shape[1]))
-    # Position t of the answer is the first of the sorted entries whose running count exceeds t.
-    running_count = multiplicity[columns].cumsum(dim=1)
-    positions = th.arange(k, device=squared.device).expand(squared.shape[0], k).contiguous()
-    picks = th.searchsorted(running_count, positions, right=True)
-    padded = th.cat([values, values.new_full((values.shape[0], 1), math.inf)], dim=1)
-    return padded.gather(1, picks)
+    candidates = (chosen_lanes[:, None, :] + offsets[None, :, None]).view(rows, groups * k)
+    searched = th.cat([values.gather(1, candidates), values[:, groups * lanes :]], dim=1)
+    return th.topk(searched, k, dim=1, largest=False).values
 
 
 def _squared_knn_among_distinct(points: th.Tensor, k: int, chunk_size: int) -> th.Tensor:
     """
     Squared distances from each point to its ``k`` nearest neighbours among the other points, its
-    copies excluded, searched among the distinct points only, each counted as often as it occurs.
-    The shapes depend on the data (``unique``), which costs nothing on a CPU and would synchronise
-    a GPU; a batch drawn with replacement often holds copies, and each one removed shrinks both
-    sides of the search.
+    copies excluded. A batch drawn with replacement often holds copies: the search runs once per
+    distinct point, among all the points, and each distinct point's own copies are masked by one
+    write per point instead of a comparison of every pair's keys. The shapes depend on the data
+    (``unique``), which costs nothing on a CPU and would synchronise a GPU.
     """
-    _, inverse, counts = th.unique(row_keys(points), return_inverse=True, return_counts=True)
-    n_distinct = counts.numel()
-    representative = th.empty(n_distinct, dtype=th.long, device=points.device)
-    representative.scatter_(0, inverse, th.arange(points.shape[0], device=points.device))
+    distinct_keys, inverse = th.unique(row_keys(points), return_inverse=True)
+    n_distinct = distinct_keys.numel()
+    columns = th.arange(points.shape[0], device=points.device)
+    representative = th.empty(n_distinct, dtype=th.long, device=points.device).scatter_(0, inverse, columns)
     distinct = points[representative]
     chunks = []
     for start in range(0, n_distinct, chunk_size):
-        squared = _squared_distances(distinct[start : start + chunk_size], distinct)
-        squared.diagonal(offset=start).fill_(math.inf)  # a point and its copies are not its neighbours
-        if n_distinct == points.shape[0]:
-            chunks.append(_k_smallest(squared, k)[0])
-        else:
-            chunks.append(_k_smallest_with_multiplicity(squared, counts, k))
+        squared = _squared_distances(distinct[start : start + chunk_size], points)
+        # Column j is a copy of distinct point inverse[j]: not a neighbour of that point's row.
+        row = inverse - start
+        in_chunk = (row >= 0) & (row < squared.shape[0])
+        squared[row[in_chunk], columns[in_chunk]] = math.inf
+        chunks.append(_k_smallest(squared, k))
     return th.cat(chunks)[inverse]
 
 
@@ -142,7 +131,7 @@ def _squared_knn(points: th.Tensor, reference: th.Tensor | None, k: int, chunk_s
             squared.masked_fill_(keys[start : start + chunk_size, None] == keys[None, :], math.inf)
         elif reference is None:
             squared.diagonal(offset=start).fill_(math.inf)
-        chunks.append(_k_smallest(squared, k)[0])
+        chunks.append(_k_smallest(squared, k))
     return th.cat(chunks)
 
 

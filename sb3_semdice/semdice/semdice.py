@@ -253,12 +253,9 @@ def _batch_sums(replay_data: Any, with_initial_observations: bool) -> dict[str, 
     return sums
 
 
-def _gradient_norm(optimizer: th.optim.Optimizer) -> th.Tensor:
-    """The norm of all of an optimizer's gradients together: NaN or inf if any entry is."""
-    gradients = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
-    if not gradients:
-        return th.zeros((), device=optimizer.param_groups[0]["params"][0].device)
-    return th.linalg.vector_norm(th.stack(th._foreach_norm(gradients)))
+def _gradients(optimizer: th.optim.Optimizer) -> list[th.Tensor]:
+    """The gradients an optimizer's step would read."""
+    return [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
 
 
 def _concat_observations(*observations: PyTorchObs) -> PyTorchObs:
@@ -626,7 +623,7 @@ class SEMDICE(OffPolicyAlgorithm):
                 replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
                 records.append(self._update(replay_data))
                 self._n_updates += 1
-        means = th.stack([th.stack([record[name] for record in records]).mean() for name in _RECORDED]).cpu()
+        means = th.stack([th.stack([record[name] for name in _RECORDED]) for record in records]).mean(dim=0).cpu()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for name, value in zip(_RECORDED, means.tolist()):
             self.logger.record(f"train/{name}", value)
@@ -698,8 +695,9 @@ class SEMDICE(OffPolicyAlgorithm):
         if self.nu_grad_penalty > 0 or self.mu_grad_penalty > 0:
             terms["dual_loss"] = terms["dual_loss"] + self._gradient_penalties(obs, flat_obs)
         with th.no_grad():
-            log_w = self.divergence.log_relu_f_prime_inv(terms["e"] / alpha)
-            w = self.divergence.ratio(terms["e"] / alpha)
+            scaled_e = terms["e"] / alpha
+            log_w = self.divergence.log_relu_f_prime_inv(scaled_e)
+            w = self.divergence.ratio(scaled_e)
             terms.update(
                 mean_e=terms["e"].mean(),
                 mean_w=w.mean(),
@@ -772,8 +770,12 @@ class SEMDICE(OffPolicyAlgorithm):
             optimizer.zero_grad()
         th.autograd.backward(list(losses.values()))
         checked = {**inputs, **losses}
-        names = [_TERMS[name] for name in checked] + [f"gradient of the {name}" for name in optimizers]
-        values = th.stack([*checked.values(), *(_gradient_norm(optimizer) for optimizer in optimizers.values())]).detach()
+        gradients = {name: _gradients(optimizer) for name, optimizer in optimizers.items()}
+        names = [_TERMS[name] for name in checked]
+        names += [f"gradient of the {name}" for name, tensors in gradients.items() for _ in tensors]
+        # Each gradient's norm is NaN or inf exactly when one of its entries is; one kernel takes them all.
+        norms = th._foreach_norm([tensor for tensors in gradients.values() for tensor in tensors])
+        values = th.stack([*checked.values(), *norms]).detach()
         finite = th.isfinite(values)
         if bool(finite.all()):
             return
