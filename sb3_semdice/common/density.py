@@ -59,31 +59,36 @@ def _k_smallest(values: th.Tensor, k: int) -> th.Tensor:
     On a CPU numpy's introselect partitions each row in place, then only the ``k`` kept are sorted:
     the same floats as ``topk``'s, in a quarter of its time on rows of 256 entries and half on rows of
     1024, where ``topk`` pays per row for a heap or a partial sort. Rows of ``_LANES_FROM_COLUMNS`` or
-    more search lanes instead. A GPU's ``topk``, a dtype numpy lacks, or a matrix autograd tracks keep
-    ``topk``.
+    more search lanes instead, where they hold two lanes. A GPU's ``topk``, a dtype numpy lacks, or a
+    matrix autograd tracks keep ``topk``.
     """
-    if values.device.type != "cpu" or values.dtype not in (th.float32, th.float64) or values.requires_grad:
-        return th.topk(values, k, dim=1, largest=False).values
-    if values.shape[1] >= _LANES_FROM_COLUMNS:
+    columns = values.shape[1]
+    on_cpu = values.device.type == "cpu" and values.dtype in (th.float32, th.float64) and not values.requires_grad
+    if on_cpu and columns < _LANES_FROM_COLUMNS:
+        array = values.numpy()
+        array.partition(k - 1, axis=1)
+        return th.from_numpy(array[:, :k]).sort(dim=1).values
+    if on_cpu and columns >= 2 * _lane_length(k):
         return _k_smallest_in_lanes(values, k)
-    array = values.numpy()
-    array.partition(k - 1, axis=1)
-    return th.from_numpy(array[:, :k]).sort(dim=1).values
+    return th.topk(values, k, dim=1, largest=False).values
+
+
+def _lane_length(k: int) -> int:
+    """The lanes :func:`_k_smallest_in_lanes` deals the columns into: as many as ``topk``'s partial sort needs (64 k)."""
+    return 2 ** math.ceil(math.log2(64 * k))
 
 
 def _k_smallest_in_lanes(values: th.Tensor, k: int) -> th.Tensor:
     """
-    The ``k`` smallest entries of each long row, ascending, as ``topk`` finds them but faster on a CPU.
-    The columns are dealt into interleaved lanes, as many as ``topk``'s partial sort needs (64 k), and
-    only the k lanes with the smallest minima are searched, with the columns the grouping leaves over:
-    an entry among a row's k smallest lies in one of those, since a lane left out has k chosen lanes
-    whose minima are no larger than its own.
+    The ``k`` smallest entries of each row of at least two lanes' columns, ascending, as ``topk`` finds
+    them but faster on a CPU. The columns are dealt into interleaved lanes, and only the k lanes with the
+    smallest minima are searched, with the columns the grouping leaves over: an entry among a row's k
+    smallest lies in one of those, since a lane left out has k chosen lanes whose minima are no larger
+    than its own.
     """
     rows, columns = values.shape
-    lanes = 2 ** math.ceil(math.log2(64 * k))
+    lanes = _lane_length(k)
     groups = columns // lanes
-    if groups < 2:
-        return th.topk(values, k, dim=1, largest=False).values
     grouped = values[:, : groups * lanes].view(rows, groups, lanes)
     chosen_lanes = th.topk(grouped.amin(dim=1), k, dim=1, largest=False, sorted=False).indices
     offsets = th.arange(0, groups * lanes, lanes, device=values.device)
