@@ -242,10 +242,14 @@ def measure_breakdown(args: argparse.Namespace) -> list[dict]:
         }
         for model in models.values():
             model.train(gradient_steps=1, batch_size=batch_size)  # warm-up at this size
-        sac_ms = 1000 / updates_per_second(models["SAC"], batch_size, updates)
+        # Alternating rounds, as in the other measurements: a slow spell of the machine then slows both arms alike.
+        elapsed = dict.fromkeys(models, 0.0)
         totals: dict[str, float] = {}
         with timed_update_steps(models["SEMDICE"], totals):
-            semdice_ms = 1000 / updates_per_second(models["SEMDICE"], batch_size, updates)
+            for _ in range(args.curve_rounds):
+                for name, model in models.items():
+                    elapsed[name] += args.curve_updates / updates_per_second(model, batch_size, args.curve_updates)
+        sac_ms, semdice_ms = (1000 * elapsed[name] / updates for name in ("SAC", "SEMDICE"))
         steps_ms = {label: 1000 * seconds / updates for label, seconds in totals.items()}
         steps_ms[REST] = semdice_ms - sum(steps_ms.values())
         rows.append(dict(batch_size=batch_size, obs_size=args.curve_batch_obs_size, updates=updates,

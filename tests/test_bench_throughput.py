@@ -76,3 +76,20 @@ def test_timing_the_update_steps_leaves_the_model_as_it_was(bench):
     counted = dict(totals)
     model.train(gradient_steps=1, batch_size=16)
     assert totals == counted  # no longer counting
+
+
+def test_breakdown_alternates_sac_and_semdice_in_rounds(bench, monkeypatch):
+    timed = []
+    updates_per_second = bench.updates_per_second
+
+    def recording(model, batch_size, updates):
+        timed.append((type(model).__name__, updates))
+        return updates_per_second(model, batch_size, updates)
+
+    monkeypatch.setattr(bench, "updates_per_second", recording)
+    args = bench.argparse.Namespace(**{**bench.QUICK, "batch_sizes": [16], "curve_batch_obs_size": 3, "hidden": 8,
+                                       "curve_rounds": 3, "curve_updates": 2, "seed": 0, "device": "cpu",
+                                       "prefill_batches": bench.PREFILL_BATCHES})
+    (row,) = bench.measure_breakdown(args)
+    assert timed == [("SAC", 2), ("SEMDICE", 2)] * 3
+    assert row["updates"] == 6 and row["sac_ms_per_update"] > 0

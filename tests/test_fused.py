@@ -305,3 +305,29 @@ def test_set_training_mode_sets_every_module_as_train_does():
     assert all(extractor.modes[-3:] == [False, True, False] for extractor in extractors)
     with pytest.raises(ValueError, match="takes a bool"):
         model.policy.set_training_mode("eval")
+
+
+@pytest.mark.parametrize("use_sde", [False, True])
+def test_actor_relus_in_place_give_the_values_and_gradients_of_sb3s(use_sde):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, use_sde=use_sde, **FAST)
+    model.learn(60)
+    relus = [module for module in model.actor.latent_pi if isinstance(module, nn.ReLU)]
+    assert len(relus) == 2 and all(relu.inplace for relu in relus)
+    sb3_actor = model.policy.make_actor()  # SB3's Actor as SB3 builds it, its ReLUs out of place
+    sb3_actor.load_state_dict(model.actor.state_dict())
+    assert not any(module.inplace for module in sb3_actor.latent_pi if isinstance(module, nn.ReLU))
+    obs = model.replay_buffer.sample(32).observations
+    results = []
+    for actor in (model.actor, sb3_actor):
+        actor.zero_grad()
+        th.manual_seed(3)
+        if use_sde:
+            actor.reset_noise()
+        actions, log_prob = actor.action_log_prob(obs)
+        (actions.sum() + log_prob.sum()).backward()
+        results.append((actions, log_prob, {name: p.grad for name, p in actor.named_parameters() if p.requires_grad}))
+    (actions, log_prob, gradients), (sb3_actions, sb3_log_prob, sb3_gradients) = results
+    assert th.equal(actions, sb3_actions) and th.equal(log_prob, sb3_log_prob)
+    # SEMDICE's fixed actor std freezes the log-std layer, which SB3's actor trains.
+    assert all(th.equal(gradients[name], sb3_gradients[name]) for name in gradients)
+    assert max(gradient.abs().max() for gradient in gradients.values()) > 0

@@ -357,6 +357,11 @@ class SEMDICEPolicy(SACPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         # SAC's target critic has no use here: the Q target mu(s) + gamma nu(s') is built from nu and mu.
         self.actor = self.make_actor()
+        # SB3's Actor builds its ReLUs out of place. In place they give the same values and gradients (ReLU's
+        # backward reads its output), without a fresh [batch, width] tensor per layer; weights only are handed on.
+        for module in self.actor.latent_pi:
+            if type(module) is nn.ReLU:
+                module.inplace = True
         if self.actor_std is not None:
             log_std_layer = self.actor.log_std
             with th.no_grad():
