@@ -29,9 +29,9 @@ def test_knn_distances_match_brute_force():
 
 @pytest.mark.parametrize(
     "columns, k",
-    # numpy's partition below 2048 columns; lanes from 2048 on, with columns left over (2100), and topk
+    # numpy's partition below 3072 columns; lanes from 3072 on, with columns left over (3100), and topk
     # where a row holds fewer than two lanes of 64 k (k = 20).
-    [(7, 1), (7, 6), (50, 6), (256, 1), (256, 6), (1024, 6), (2048, 1), (2048, 6), (2100, 6), (2048, 20)],
+    [(7, 1), (7, 6), (50, 6), (256, 1), (256, 6), (1024, 6), (2048, 6), (3072, 1), (3072, 6), (3100, 6), (3072, 20)],
 )
 @pytest.mark.parametrize("dtype", [th.float32, th.float64])
 def test_k_smallest_is_topk(columns, k, dtype):

@@ -48,8 +48,9 @@ def _squared_distances(points: th.Tensor, reference: th.Tensor) -> th.Tensor:
 
 
 # From rows this long on, lanes with topk's partial sort (:func:`_k_smallest_in_lanes`) beat numpy's partition
-# on a CPU: 22 ms against 36 on a 4096 x 4096 matrix, a tie at 2048, and slower below.
-_LANES_FROM_COLUMNS = 2048
+# on a CPU (k = 6, one thread, the same run): 21 ms against 30 on a 4096 x 4096 matrix and 13.6 against 15.8 on
+# 3072 x 3072, but 7.7 against 5.9 on 2048 x 2048.
+_LANES_FROM_COLUMNS = 3072
 
 
 def _k_smallest(values: th.Tensor, k: int) -> th.Tensor:
