@@ -47,6 +47,17 @@ def create_state_function_net(features_dim: int, net_arch: list[int]) -> nn.Sequ
     return nn.Sequential(*layers)
 
 
+def _relus_in_place(module: nn.Module) -> None:
+    """
+    Make the ReLUs of ``module`` work in place: the same values and gradients (ReLU's backward reads its
+    output), without a fresh [batch, width] tensor per layer. Only for ReLUs that follow a layer's output,
+    never the observations.
+    """
+    for submodule in module.modules():
+        if type(submodule) is nn.ReLU:
+            submodule.inplace = True
+
+
 class StateFunction(BaseModel):
     """
     A scalar function of the state, s -> R, used for SEMDICE's nu (Bellman-flow multiplier)
@@ -150,8 +161,7 @@ class EnsembleCritic(BaseModel):
         sizes = [features_dim + get_action_dim(self.action_space), *self.net_arch, 1]
         self.layers = nn.ModuleList(EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:]))
         self.activation = activation_fn()
-        if type(self.activation) is nn.ReLU:
-            self.activation.inplace = True
+        _relus_in_place(self.activation)
 
     def features(self, obs: PyTorchObs) -> th.Tensor:
         """The features the heads read; a shared extractor is trained by the actor only."""
@@ -357,11 +367,8 @@ class SEMDICEPolicy(SACPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         # SAC's target critic has no use here: the Q target mu(s) + gamma nu(s') is built from nu and mu.
         self.actor = self.make_actor()
-        # SB3's Actor builds its ReLUs out of place. In place they give the same values and gradients (ReLU's
-        # backward reads its output), without a fresh [batch, width] tensor per layer; weights only are handed on.
-        for module in self.actor.latent_pi:
-            if type(module) is nn.ReLU:
-                module.inplace = True
+        # SB3's Actor builds its ReLUs out of place; only its weights are handed on.
+        _relus_in_place(self.actor.latent_pi)
         if self.actor_std is not None:
             log_std_layer = self.actor.log_std
             with th.no_grad():
