@@ -11,7 +11,7 @@ not change, so it is measured once per seed and its curve is flat.
 Each finished run (domain, method, seed, configuration) is cached in ``--cache`` at once, so an
 interrupted benchmark resumes where it stopped and a re-run with the same flags only re-plots.
 Processes running different domains or methods may share one cache (each merges its runs in under a file lock).
-Every run is a task of ``sb3_semdice.grid``: serial by default, on a local Ray with ``--workers N``, on a Ray
+Every run is a task of ``sb3_semdice.experiments.grid``: serial by default, on a local Ray with ``--workers N``, on a Ray
 cluster with ``--ray-address``; a run that fails twice is reported and the script exits non-zero.
 
 jaco's episodes have 250 steps, walker's and quadruped's 1000: every evaluation uses ``--n-states`` states of
@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import copy
 import hashlib
-import inspect
 import json
 import numbers
 import os
@@ -69,7 +68,8 @@ from sb3_semdice.baselines import APT  # noqa: E402
 from sb3_semdice.envs import urlb_env_id  # noqa: E402
 from sb3_semdice.evaluation import state_entropy  # noqa: E402
 from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH, SEMDICEPolicy  # noqa: E402
-from sb3_semdice.grid import (  # noqa: E402
+from sb3_semdice.experiments.defaults import class_defaults, semdice_defaults  # noqa: E402
+from sb3_semdice.experiments.grid import (  # noqa: E402
     GridRun,
     check_backend,
     failure_message,
@@ -142,29 +142,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         for problem in unmatched_settings(args):
             parser.error(f"{problem}: pass the same value to both (--semdice-kwargs and the APT flag), or the comparison is unfair.")
     return args
-
-
-def class_defaults(cls: type) -> dict[str, Any]:
-    """:return: the keyword defaults of ``cls``'s constructor, JSON-able (a class by its name)"""
-    return {
-        name: parameter.default if isinstance(parameter.default, (str, int, float, bool, type(None))) else repr(parameter.default)
-        for name, parameter in inspect.signature(cls.__init__).parameters.items()
-        if parameter.default is not inspect.Parameter.empty
-    }
-
-
-def semdice_defaults(kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
-    """
-    SEMDICE's and its policy's defaults, except those ``kwargs`` replace: part of each SEMDICE run's configuration,
-    so that a cached run is not reused once a default it ran with changes.
-
-    :param kwargs: SEMDICE's keywords (with ``policy_kwargs``)
-    """
-    kwargs = kwargs or {}
-    defaults = {"SEMDICE": class_defaults(SEMDICE), "SEMDICEPolicy": class_defaults(SEMDICEPolicy)}
-    for cls, given in (("SEMDICE", kwargs), ("SEMDICEPolicy", kwargs.get("policy_kwargs", {}))):
-        defaults[cls] = {name: value for name, value in defaults[cls].items() if name not in given}
-    return defaults
 
 
 def unmatched_settings(args: argparse.Namespace) -> list[str]:

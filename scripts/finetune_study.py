@@ -23,7 +23,7 @@ Finished runs are cached in ``<cache-dir>/<fingerprint>/`` (the pre-trained zips
 where the fingerprint hashes the settings that a run's result depends on: a re-run skips them, so an
 interrupted study resumes, and more seeds, tasks or arms add to the same cache. A warm-start run records
 its ``WarmStart``; when ``WarmStart``'s defaults change, the runs made with the old ones are redone.
-Every run is a task of ``sb3_semdice.grid``: serial by default, on a local Ray with ``--workers N``, on a Ray
+Every run is a task of ``sb3_semdice.experiments.grid``: serial by default, on a local Ray with ``--workers N``, on a Ray
 cluster with ``--ray-address`` (whose nodes must share the cache folder: fine-tuning reads the pre-trained zips).
 
 Usage (the issue's budget on a CPU)::
@@ -56,7 +56,6 @@ from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 from stable_baselines3.common.save_util import load_from_zip_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-import benchmark_urlb  # noqa: E402
 from sb3_semdice import SEMDICE  # noqa: E402
 from sb3_semdice.common.aggregate import (  # noqa: E402
     BOOTSTRAP_RESAMPLES,
@@ -66,7 +65,8 @@ from sb3_semdice.common.aggregate import (  # noqa: E402
 )
 from sb3_semdice.envs import DOMAINS, TASKS, urlb_env_id  # noqa: E402
 from sb3_semdice.finetune import WarmStart, make_finetune_model  # noqa: E402
-from sb3_semdice.grid import (  # noqa: E402
+from sb3_semdice.experiments.defaults import semdice_defaults  # noqa: E402
+from sb3_semdice.experiments.grid import (  # noqa: E402
     GridRun,
     check_backend,
     failure_message,
@@ -267,7 +267,7 @@ def run_settings(args: argparse.Namespace, pretrained: list[tuple[str, int]]) ->
     """
     settings: dict[str, Any] = {name: getattr(args, name) for name in RUN_SETTINGS}
     if args.pretrained_dir is None:
-        settings["semdice_defaults"] = benchmark_urlb.semdice_defaults()
+        settings["semdice_defaults"] = semdice_defaults()
         return settings
     settings["pretrained_models"] = {
         f"{domain}_seed{seed}": hashlib.sha1(pretrained_source(args, domain, seed).read_bytes()).hexdigest()[:12]

@@ -39,7 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 import benchmark_urlb
-from sb3_semdice.grid import check_backend, failure_message, relative_to, run_grid, save_json
+from sb3_semdice.experiments.grid import check_backend, failure_message, relative_to, run_grid, save_json
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORTED_SEEDS = range(0, 3)

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 import finetune_study
-from sb3_semdice.grid import relative_to, save_json
+from sb3_semdice.experiments.grid import relative_to, save_json
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORTED_SEEDS = range(0, 3)

@@ -22,8 +22,8 @@ import optuna
 import pytest
 from tqdm import tqdm
 
-from sb3_semdice import grid
-from sb3_semdice.grid import GridRun, load_json, merge_json, relative_to, run_grid
+from sb3_semdice.experiments import grid
+from sb3_semdice.experiments.grid import GridRun, load_json, merge_json, relative_to, run_grid
 
 from script_modules import load_script
 

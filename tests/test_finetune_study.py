@@ -11,7 +11,7 @@ import pytest
 from sb3_semdice import SEMDICE
 from sb3_semdice.common.aggregate import interquartile_mean, iqm_with_interval, stratified_resamples
 from sb3_semdice.finetune import WarmStart
-from sb3_semdice.grid import load_json
+from sb3_semdice.experiments.grid import load_json
 
 from script_modules import load_script
 
@@ -359,5 +359,5 @@ def test_a_re_made_model_or_a_changed_default_gets_runs_of_its_own(tmp_path, mon
     pretraining = study.parse_args(["--domains", "walker"])
     defaults = study.run_settings(pretraining, [("walker", 0)])["semdice_defaults"]
     assert defaults["SEMDICEPolicy"]["n_critics"] == 1
-    monkeypatch.setattr(study.benchmark_urlb, "semdice_defaults", lambda: {**defaults, "SEMDICE": {"knn_k": 99}})
+    monkeypatch.setattr(study, "semdice_defaults", lambda: {**defaults, "SEMDICE": {"knn_k": 99}})
     assert study.run_settings(pretraining, [("walker", 0)])["semdice_defaults"] != defaults
