@@ -172,7 +172,9 @@ class APT(SAC):
             raise ValueError("APT supports 1-step returns only: n-step returns would sum the stored env rewards.")
         batch_size = kwargs.get("batch_size", 256)
         if batch_size <= knn_k:
-            raise ValueError(f"batch_size={batch_size} must exceed knn_k={knn_k}: each batch state needs knn_k neighbours.")
+            raise ValueError(
+                f"batch_size={batch_size} must exceed knn_k={knn_k}: each batch state needs knn_k neighbours."
+            )
         replay_buffer_kwargs = {
             "knn_k": knn_k,
             "knn_avg": knn_avg,

@@ -216,7 +216,10 @@ def collect_states(
     cuda_devices = [device.index or 0] if device.type == "cuda" else []
     seeded = seed is not None
     try:
-        with _SEEDED_ROLLOUT if seeded else contextlib.nullcontext(), th.random.fork_rng(devices=cuda_devices, enabled=seeded):
+        with (
+            _SEEDED_ROLLOUT if seeded else contextlib.nullcontext(),
+            th.random.fork_rng(devices=cuda_devices, enabled=seeded),
+        ):
             if seeded:
                 th.manual_seed(seed)
             states = _rollout(model, env, n_states, seed, deterministic)
@@ -383,12 +386,16 @@ class EntropyEvalCallback(BaseCallback):
     def evaluate(self) -> float:
         """Measure, record and dump the state entropy now; also kept in ``timesteps`` / ``entropies``."""
         assert self.eval_env is not None
-        entropy = state_entropy(self.model, self.eval_env, n_states=self.n_states, k=self.k, scale=self.scale, seed=self.seed)
+        entropy = state_entropy(
+            self.model, self.eval_env, n_states=self.n_states, k=self.k, scale=self.scale, seed=self.seed
+        )
         is_best = entropy > max(self.entropies, default=-np.inf)
         self.timesteps.append(self.num_timesteps)
         self.entropies.append(entropy)
         if self.log_path is not None:
-            np.savez(os.path.join(self.log_path, "evaluations.npz"), timesteps=self.timesteps, state_entropy=self.entropies)
+            np.savez(
+                os.path.join(self.log_path, "evaluations.npz"), timesteps=self.timesteps, state_entropy=self.entropies
+            )
         if is_best and self.best_model_save_path is not None:
             self.model.save(os.path.join(self.best_model_save_path, "best_model"))
         if self.verbose >= 1:

@@ -45,8 +45,8 @@ from stable_baselines3.sac.policies import Actor
 from torch import nn
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
-from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.common.buffers import DictDICEReplayBuffer
+from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.semdice import SEMDICE
 
 ALGOS: dict[str, type[SAC] | type[TD3]] = {"sac": SAC, "td3": TD3, "ddpg": DDPG}
@@ -399,7 +399,9 @@ class _WarmStartMixin:
         self._actor_updates = 0
         self._exploration_pending = warm_start is not None and warm_start.match_exploration
         super().__init__(*args, **kwargs)  # type: ignore[call-arg]
-        self.pretrained_actor = None if pretrained is None else _frozen_actor_copy(load_semdice(pretrained), self.device)
+        self.pretrained_actor = (
+            None if pretrained is None else _frozen_actor_copy(load_semdice(pretrained), self.device)
+        )
         if warm_start is not None:
             self._check_warm_start(warm_start)
 
@@ -593,7 +595,9 @@ class WarmStartTD3(_WarmStartMixin, TD3):
     def _check_warm_start(self, warm_start: WarmStart) -> None:
         super()._check_warm_start(warm_start)
         if warm_start.anchor == "kl":
-            raise ValueError(f"WarmStart anchor='kl' needs a stochastic actor, not {type(self).__name__}'s: use anchor='mean'.")
+            raise ValueError(
+                f"WarmStart anchor='kl' needs a stochastic actor, not {type(self).__name__}'s: use anchor='mean'."
+            )
 
     def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
         with th.no_grad():
@@ -642,7 +646,15 @@ HYPERPARAMS_FOLDER = Path(__file__).resolve().parent / "hyperparams"
 # The architecture is the pre-trained model's (finetune_kwargs), whatever a file says.
 _ARCHITECTURE_KEYS = ("policy", "policy_kwargs")
 # Entries of rl_zoo3's files that configure its experiment manager, not the algorithm.
-_ZOO_ONLY_KEYS = ("n_envs", "normalize", "normalize_kwargs", "frame_stack", "env_wrapper", "vec_env_wrapper", "callback")
+_ZOO_ONLY_KEYS = (
+    "n_envs",
+    "normalize",
+    "normalize_kwargs",
+    "frame_stack",
+    "env_wrapper",
+    "vec_env_wrapper",
+    "callback",
+)
 _NOISE_CLASSES = {"normal": NormalActionNoise, "ornstein-uhlenbeck": OrnsteinUhlenbeckActionNoise}
 # What the CLI prints of the model it built: every setting a fine-tuning run depends on, when the algorithm has it.
 _PRINTED_SETTINGS = (
@@ -687,7 +699,9 @@ def algorithm_kwargs(hyperparams: dict[str, Any], action_space: spaces.Space) ->
             f"{', '.join(zoo_only)} configure rl_zoo3's experiment manager, which this CLI does not run: "
             "fine-tune with `semdice-zoo train --pretrained ...`, or remove them."
         )
-    kwargs = {key: value for key, value in hyperparams.items() if key not in (*_ARCHITECTURE_KEYS, "noise_type", "noise_std")}
+    kwargs = {
+        key: value for key, value in hyperparams.items() if key not in (*_ARCHITECTURE_KEYS, "noise_type", "noise_std")
+    }
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     noise_type = hyperparams.get("noise_type")
@@ -703,12 +717,16 @@ def algorithm_kwargs(hyperparams: dict[str, Any], action_space: spaces.Space) ->
 def add_warm_start_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the warm start's flags (:class:`WarmStart`'s fields; unset ones keep its defaults) to ``parser``."""
     group = parser.add_argument_group("warm start (see sb3_semdice.finetune.WarmStart)")
-    group.add_argument("--no-warm-start", action="store_true", help="the plain hand-off: SB3's uniform warm-up and settings")
+    group.add_argument(
+        "--no-warm-start", action="store_true", help="the plain hand-off: SB3's uniform warm-up and settings"
+    )
     group.add_argument("--no-policy-warmup", action="store_true", help="SB3's uniform random warm-up actions")
     group.add_argument("--critic-warmup-steps", type=int, help="first gradient steps that update the critic only")
     group.add_argument("--no-match-exploration", action="store_true", help="SB3's target entropy / action noise")
     group.add_argument("--initial-ent-coef", type=float, help="SAC's entropy coefficient when the updates start")
-    group.add_argument("--anchor", choices=[*ANCHORS, "none"], help="penalty for moving away from the pre-trained actor")
+    group.add_argument(
+        "--anchor", choices=[*ANCHORS, "none"], help="penalty for moving away from the pre-trained actor"
+    )
     group.add_argument("--anchor-weight", type=float, help="the anchor's weight at the first actor update")
     group.add_argument("--anchor-steps", type=int, help="actor updates over which the anchor's weight decays to 0")
     group.add_argument("--actor-lr-ramp-steps", type=int, help="actor updates over which its learning rate ramps up")
@@ -722,7 +740,14 @@ def warm_start_from_args(args: argparse.Namespace) -> WarmStart | None:
     """
     given: dict[str, Any] = {
         name: getattr(args, name)
-        for name in ("critic_warmup_steps", "initial_ent_coef", "anchor", "anchor_weight", "anchor_steps", "actor_lr_ramp_steps")
+        for name in (
+            "critic_warmup_steps",
+            "initial_ent_coef",
+            "anchor",
+            "anchor_weight",
+            "anchor_steps",
+            "actor_lr_ramp_steps",
+        )
         if getattr(args, name) is not None
     }
     if args.no_policy_warmup:
@@ -754,10 +779,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         required=True,
         help="gymnasium id, e.g. urlb/walker-walk-v0; prefix a module to import, e.g. shimmy:dm_control/walker-walk-v0",
     )
-    parser.add_argument("-n", "--n-timesteps", type=int, help="fine-tuning env steps (default: the file's, else 100000)")
+    parser.add_argument(
+        "-n", "--n-timesteps", type=int, help="fine-tuning env steps (default: the file's, else 100000)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--copy-critic", action="store_true", help="also initialise the Q networks' hidden layers")
-    parser.add_argument("-conf", "--conf-file", help="rl_zoo3-format yml file (default: sb3-semdice's hyperparams/<algo>.yml)")
+    parser.add_argument(
+        "-conf", "--conf-file", help="rl_zoo3-format yml file (default: sb3-semdice's hyperparams/<algo>.yml)"
+    )
     parser.add_argument(
         "-params", "--hyperparams", nargs="+", action=StoreDict, default={}, metavar="KEY:VALUE",
         help="override the file's settings, rl_zoo3's syntax: learning_rate:1e-4 batch_size:256",
@@ -796,7 +825,9 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
         seed=args.seed, device=args.device, **kwargs,
     )  # fmt: skip
     ignored = [key for key in _ARCHITECTURE_KEYS if key in hyperparams]
-    print(f"Fine-tuning {args.algo.upper()} on {args.env} for {n_timesteps} steps from {args.pretrained}, seed {args.seed}")
+    print(
+        f"Fine-tuning {args.algo.upper()} on {args.env} for {n_timesteps} steps from {args.pretrained}, seed {args.seed}"
+    )
     print(f"  settings ({source}{', then --hyperparams' if args.hyperparams else ''}; the rest SB3's defaults):")
     print("    " + ", ".join(f"{name}={_setting(model, name)}" for name in _PRINTED_SETTINGS if hasattr(model, name)))
     architecture = {key: model.policy_kwargs[key] for key in ("net_arch", "activation_fn")}

@@ -52,17 +52,17 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import torch as th  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-from stable_baselines3 import SAC  # noqa: E402
-from stable_baselines3.common.buffers import ReplayBuffer  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from tqdm import tqdm
 
-import sb3_semdice.envs  # noqa: E402,F401
-from sb3_semdice import SEMDICE, DICEReplayBuffer  # noqa: E402
-from sb3_semdice.common.buffers import held_nbytes  # noqa: E402
+import sb3_semdice.envs  # noqa: F401
+from sb3_semdice import SEMDICE, DICEReplayBuffer
+from sb3_semdice.common.buffers import held_nbytes
 
 ALGORITHMS = {"SAC": SAC, "SEMDICE": SEMDICE}
 # The env-steps measurement also times SEMDICE with SAC's twin Q heads, the default before one head was chosen
@@ -146,7 +146,14 @@ def expected_distinct_fraction(batch_size: int, transitions: int) -> float:
 
 
 def build(
-    name: str, env_id: str, hidden: int, batch_size: int, train_freq: int, gradient_steps: int, seed: int, device: str,
+    name: str,
+    env_id: str,
+    hidden: int,
+    batch_size: int,
+    train_freq: int,
+    gradient_steps: int,
+    seed: int,
+    device: str,
     prefill_batches: int = PREFILL_BATCHES,
 ):
     """
@@ -169,7 +176,13 @@ def build(
 
 
 def build_filled(
-    name: str, obs_size: int, hidden: int, batch_size: int, seed: int, device: str, prefill_batches: int = PREFILL_BATCHES
+    name: str,
+    obs_size: int,
+    hidden: int,
+    batch_size: int,
+    seed: int,
+    device: str,
+    prefill_batches: int = PREFILL_BATCHES,
 ):
     """
     A model whose buffer holds ``prefill_batches * batch_size`` transitions of :class:`GaussianObservationEnv`, after
@@ -237,7 +250,9 @@ def measure_breakdown(args: argparse.Namespace) -> list[dict]:
     updates = args.curve_updates * args.curve_rounds
     for batch_size in tqdm(args.batch_sizes, desc="breakdown"):
         models = {
-            name: build_filled(name, args.curve_batch_obs_size, args.hidden, batch_size, args.seed, args.device, args.prefill_batches)
+            name: build_filled(
+                name, args.curve_batch_obs_size, args.hidden, batch_size, args.seed, args.device, args.prefill_batches
+            )
             for name in ALGORITHMS
         }
         for model in models.values():
@@ -252,9 +267,17 @@ def measure_breakdown(args: argparse.Namespace) -> list[dict]:
         sac_ms, semdice_ms = (1000 * elapsed[name] / updates for name in ("SAC", "SEMDICE"))
         steps_ms = {label: 1000 * seconds / updates for label, seconds in totals.items()}
         steps_ms[REST] = semdice_ms - sum(steps_ms.values())
-        rows.append(dict(batch_size=batch_size, obs_size=args.curve_batch_obs_size, updates=updates,
-                         distinct_fraction=expected_distinct_fraction(batch_size, args.prefill_batches * batch_size),
-                         sac_ms_per_update=sac_ms, semdice_ms_per_update=semdice_ms, semdice_steps_ms=steps_ms))
+        rows.append(
+            dict(
+                batch_size=batch_size,
+                obs_size=args.curve_batch_obs_size,
+                updates=updates,
+                distinct_fraction=expected_distinct_fraction(batch_size, args.prefill_batches * batch_size),
+                sac_ms_per_update=sac_ms,
+                semdice_ms_per_update=semdice_ms,
+                semdice_steps_ms=steps_ms,
+            )
+        )
     return rows
 
 
@@ -282,7 +305,14 @@ def measure_env_steps(args: argparse.Namespace) -> list[dict]:
     for batch_size in args.batch_sizes:
         models = {
             name: build(
-                name, args.env, args.hidden, batch_size, args.train_freq, args.gradient_steps, args.seed, args.device,
+                name,
+                args.env,
+                args.hidden,
+                batch_size,
+                args.train_freq,
+                args.gradient_steps,
+                args.seed,
+                args.device,
                 args.prefill_batches,
             )
             for name in ENV_STEP_ARMS
@@ -313,19 +343,31 @@ def measure_cost_curve(args: argparse.Namespace) -> dict:
     vs_batch_size, vs_observation_size = [], []
     for obs_size in tqdm(sorted({*args.curve_obs_sizes, args.curve_batch_obs_size}), desc="cost curve"):
         models = {
-            name: build_filled(name, obs_size, args.hidden, largest_batch_size, args.seed, args.device, args.prefill_batches)
+            name: build_filled(
+                name, obs_size, args.hidden, largest_batch_size, args.seed, args.device, args.prefill_batches
+            )
             for name in ALGORITHMS
         }
         if obs_size == args.curve_batch_obs_size:
             for batch_size in args.curve_batch_sizes:
-                vs_batch_size.append(dict(obs_size=obs_size, batch_size=batch_size,
-                                          distinct_fraction=expected_distinct_fraction(batch_size, transitions),
-                                          **measure_updates(models, batch_size, args)))
+                vs_batch_size.append(
+                    dict(
+                        obs_size=obs_size,
+                        batch_size=batch_size,
+                        distinct_fraction=expected_distinct_fraction(batch_size, transitions),
+                        **measure_updates(models, batch_size, args),
+                    )
+                )
         if obs_size in args.curve_obs_sizes:
             batch_size = args.curve_obs_batch_size
-            vs_observation_size.append(dict(obs_size=obs_size, batch_size=batch_size,
-                                            distinct_fraction=expected_distinct_fraction(batch_size, transitions),
-                                            **measure_updates(models, batch_size, args)))
+            vs_observation_size.append(
+                dict(
+                    obs_size=obs_size,
+                    batch_size=batch_size,
+                    distinct_fraction=expected_distinct_fraction(batch_size, transitions),
+                    **measure_updates(models, batch_size, args),
+                )
+            )
     return dict(
         action_size=CURVE_ACTION_SIZE,
         buffer_transitions=transitions,
@@ -344,7 +386,9 @@ def measure_memory(args: argparse.Namespace) -> list[dict]:
         size, observation_space, action_space = args.memory_buffer_size, env.observation_space, env.action_space
         env.close()
         sb3 = held_nbytes(ReplayBuffer(size, observation_space, action_space))
-        without_initial = held_nbytes(DICEReplayBuffer(size, observation_space, action_space, store_initial_observations=False))
+        without_initial = held_nbytes(
+            DICEReplayBuffer(size, observation_space, action_space, store_initial_observations=False)
+        )
         semdice = DICEReplayBuffer(size, observation_space, action_space)
         empty = held_nbytes(semdice)
         # Its episode table as the buffer's adds would leave it, without writing (committing) the buffer's arrays.
@@ -380,30 +424,47 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--curve-batch-sizes", type=int, nargs="+", default=[256, 512, 1024, 2048, 4096])
     parser.add_argument("--curve-obs-sizes", type=int, nargs="+", default=[24, 78, 256])
     parser.add_argument("--curve-batch-obs-size", type=int, default=24, help="observation size of the batch-size sweep")
-    parser.add_argument("--curve-obs-batch-size", type=int, default=256, help="batch size of the observation-size sweep")
+    parser.add_argument(
+        "--curve-obs-batch-size", type=int, default=256, help="batch size of the observation-size sweep"
+    )
     parser.add_argument("--curve-updates", type=int, default=20, help="updates per measured round")
     parser.add_argument("--curve-rounds", type=int, default=3)
     parser.add_argument("--memory-envs", nargs="+", default=["urlb/walker-walk-v0", "urlb/quadruped-walk-v0"])
     parser.add_argument("--memory-buffer-size", type=int, default=1_000_000)
-    parser.add_argument("--prefill-batches", type=int, default=PREFILL_BATCHES,
-                        help="batches of transitions in each buffer before timing (default: %(default)s)")
-    parser.add_argument("--quick", action="store_true", help=f"tiny sizes, to check that the script runs; sets {sorted(QUICK)}")
+    parser.add_argument(
+        "--prefill-batches",
+        type=int,
+        default=PREFILL_BATCHES,
+        help="batches of transitions in each buffer before timing (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help=f"tiny sizes, to check that the script runs; sets {sorted(QUICK)}"
+    )
     parser.add_argument("--threads", type=int, default=th.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu", help="torch device of every model, e.g. cuda (default: cpu)")
-    parser.add_argument("--out", type=Path, help="default: benchmarks/throughput.json; with --quick, in the temp folder")
+    parser.add_argument(
+        "--out", type=Path, help="default: benchmarks/throughput.json; with --quick, in the temp folder"
+    )
     args = parser.parse_args(argv)
     if args.quick:
         vars(args).update(QUICK)
     if args.out is None:
-        args.out = Path(tempfile.gettempdir(), "throughput_quick.json") if args.quick else Path("benchmarks/throughput.json")
+        args.out = (
+            Path(tempfile.gettempdir(), "throughput_quick.json") if args.quick else Path("benchmarks/throughput.json")
+        )
     th.set_num_threads(args.threads)
     if th.device(args.device).type == "cuda" and not th.cuda.is_available():
         parser.error(f"--device {args.device}: this torch sees no CUDA device; drop --device or run where one is.")
 
     report: dict = dict(
-        config=dict(vars(args), out=str(args.out), torch=th.__version__, machine=platform.processor() or platform.machine(),
-                    accelerator=th.cuda.get_device_name(args.device) if th.device(args.device).type == "cuda" else None),
+        config=dict(
+            vars(args),
+            out=str(args.out),
+            torch=th.__version__,
+            machine=platform.processor() or platform.machine(),
+            accelerator=th.cuda.get_device_name(args.device) if th.device(args.device).type == "cuda" else None,
+        ),
     )
     if "memory" in args.measure:
         report["memory"] = measure_memory(args)
@@ -439,7 +500,9 @@ def print_tables(report: dict) -> None:
     config = report["config"]
     if "memory" in report:
         print(f"\nReplay memory, {config['memory_buffer_size']} transitions (MiB of arrays; SEMDICE / SB3)")
-        print("| env | SB3 ReplayBuffer | SEMDICE empty | SEMDICE, full buffer's episode starts | store_initial_observations=False |")
+        print(
+            "| env | SB3 ReplayBuffer | SEMDICE empty | SEMDICE, full buffer's episode starts | store_initial_observations=False |"
+        )
         print("|---|---|---|---|---|")
         for row in report["memory"]:
             mib, ratio = {key: value / 2**20 for key, value in row["semdice_bytes"].items()}, row["ratio"]
@@ -449,10 +512,14 @@ def print_tables(report: dict) -> None:
                 f"({ratio['store_initial_observations_false']:.4f}) |"
             )
     if "results" in report:
-        print(f"\n{config['env']}, net [{config['hidden']}, {config['hidden']}], train_freq {config['train_freq']}, "
-              f"gradient_steps {config['gradient_steps']}, {config['threads']} torch thread(s), "
-              f"{config['rounds']} rounds of {config['steps']} steps (median; per-round range)")
-        print(f"| batch | distinct rows | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {TWIN_Q_HEADS} steps/s | its ratio to SAC |")
+        print(
+            f"\n{config['env']}, net [{config['hidden']}, {config['hidden']}], train_freq {config['train_freq']}, "
+            f"gradient_steps {config['gradient_steps']}, {config['threads']} torch thread(s), "
+            f"{config['rounds']} rounds of {config['steps']} steps (median; per-round range)"
+        )
+        print(
+            f"| batch | distinct rows | SAC steps/s | SEMDICE steps/s | SEMDICE/SAC | {TWIN_Q_HEADS} steps/s | its ratio to SAC |"
+        )
         print("|---|---|---|---|---|---|---|")
         for row in report["results"]:
             print(
@@ -462,9 +529,11 @@ def print_tables(report: dict) -> None:
             )
     if "cost_curve" in report:
         curve = report["cost_curve"]
-        print(f"\nUpdates/s, net [{config['hidden']}, {config['hidden']}], action size {curve['action_size']}, "
-              f"{config['threads']} torch thread(s), {curve['rounds']} rounds of {curve['updates_per_round']} updates "
-              "(median; per-round range)")
+        print(
+            f"\nUpdates/s, net [{config['hidden']}, {config['hidden']}], action size {curve['action_size']}, "
+            f"{config['threads']} torch thread(s), {curve['rounds']} rounds of {curve['updates_per_round']} updates "
+            "(median; per-round range)"
+        )
         print("| batch | obs size | distinct rows | SAC updates/s | SEMDICE updates/s | SEMDICE/SAC |")
         print("|---|---|---|---|---|---|")
         for row in curve["vs_batch_size"] + curve["vs_observation_size"]:
@@ -476,8 +545,10 @@ def print_tables(report: dict) -> None:
 
     if "breakdown" in report:
         rows = report["breakdown"]
-        print(f"\nms per update, net [{config['hidden']}, {config['hidden']}], obs size {rows[0]['obs_size']}, "
-              f"{config['threads']} torch thread(s), {rows[0]['updates']} updates")
+        print(
+            f"\nms per update, net [{config['hidden']}, {config['hidden']}], obs size {rows[0]['obs_size']}, "
+            f"{config['threads']} torch thread(s), {rows[0]['updates']} updates"
+        )
         print("| step | " + " | ".join(f"batch {row['batch_size']}" for row in rows) + " |")
         print("|---|" + "---|" * len(rows))
         for label in rows[0]["semdice_steps_ms"]:
@@ -505,16 +576,25 @@ def plot(report: dict, path: Path) -> None:
     for offset, name in zip((-width, 0.0, width), ENV_STEP_ARMS):
         positions = np.arange(len(results)) + offset
         values = [row["steps_per_second"][name] for row in results]
-        ax.bar(positions, [np.median(v) for v in values], width, label=name,
-               yerr=[[np.median(v) - min(v) for v in values], [max(v) - np.median(v) for v in values]], capsize=4)
+        ax.bar(
+            positions,
+            [np.median(v) for v in values],
+            width,
+            label=name,
+            yerr=[[np.median(v) - min(v) for v in values], [max(v) - np.median(v) for v in values]],
+            capsize=4,
+        )
     for index, row in enumerate(results):
         top = max(max(values) for values in row["steps_per_second"].values())
         ax.text(index, top * 1.05, f"ratios {row['ratio']:.2f} / {row['twin_q_heads_ratio']:.2f}", ha="center")
     ax.set_xticks(np.arange(len(results)), [f"batch {row['batch_size']}" for row in results])
     config = report["config"]
     ax.set_ylabel("env steps / s (with updates)")
-    ax.set_title(f"{config['env']}, hidden {config['hidden']}, {config['threads']} thread(s); "
-                 "ratios to SAC: SEMDICE / twin Q heads", fontsize=9)
+    ax.set_title(
+        f"{config['env']}, hidden {config['hidden']}, {config['threads']} thread(s); "
+        "ratios to SAC: SEMDICE / twin Q heads",
+        fontsize=9,
+    )
     ax.legend(loc="upper right")
     ax.margins(y=0.15)
     fig.tight_layout()
@@ -534,17 +614,33 @@ def plot_cost_curve(report: dict, path: Path) -> None:
         for name in ALGORITHMS:
             medians = np.array([row["median_updates_per_second"][name] for row in rows])
             ranges = np.array([row["range_updates_per_second"][name] for row in rows]).reshape(-1, 2)
-            ax.errorbar(xs, medians, yerr=[medians - ranges[:, 0], ranges[:, 1] - medians], marker="o", capsize=4, label=name)
+            ax.errorbar(
+                xs, medians, yerr=[medians - ranges[:, 0], ranges[:, 1] - medians], marker="o", capsize=4, label=name
+            )
         for x, row in zip(xs, rows):
-            ax.annotate(f"{row['ratio']:.2f}", (x, row["median_updates_per_second"]["SEMDICE"]), textcoords="offset points",
-                        xytext=(0, -14), ha="center", fontsize=8)
+            ax.annotate(
+                f"{row['ratio']:.2f}",
+                (x, row["median_updates_per_second"]["SEMDICE"]),
+                textcoords="offset points",
+                xytext=(0, -14),
+                ha="center",
+                fontsize=8,
+            )
         fixed = f"observation size {rows[0]['obs_size']}" if x_key == "batch_size" else f"batch {rows[0]['batch_size']}"
-        ax.set(xscale="log", yscale="log", xlabel=x_label, ylabel="updates / s", title=f"{fixed} (SEMDICE/SAC under its points)")
+        ax.set(
+            xscale="log",
+            yscale="log",
+            xlabel=x_label,
+            ylabel="updates / s",
+            title=f"{fixed} (SEMDICE/SAC under its points)",
+        )
         ax.set_xticks(xs, [str(x) for x in xs], minor=False)
         ax.set_xticks([], minor=True)
         ax.legend()
-    fig.suptitle(f"hidden {config['hidden']}, action size {curve['action_size']}, {config['threads']} thread(s); "
-                 "bars: per-round range")
+    fig.suptitle(
+        f"hidden {config['hidden']}, action size {curve['action_size']}, {config['threads']} thread(s); "
+        "bars: per-round range"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -563,8 +659,11 @@ def plot_breakdown(report: dict, path: Path) -> None:
         bottom += values
     ax.bar(positions + 0.2, [row["sac_ms_per_update"] for row in rows], 0.4, color="grey", label="SAC (whole update)")
     ax.set_xticks(positions, [f"batch {row['batch_size']}" for row in rows])
-    ax.set(ylabel="ms per update", title=f"SEMDICE's update by step (left) vs SAC's (right); hidden {config['hidden']}, "
-           f"{config['threads']} thread(s)")
+    ax.set(
+        ylabel="ms per update",
+        title=f"SEMDICE's update by step (left) vs SAC's (right); hidden {config['hidden']}, "
+        f"{config['threads']} thread(s)",
+    )
     ax.title.set_fontsize(9)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -56,20 +56,19 @@ from typing import Any, NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import torch as th  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm import tqdm
 
-import sb3_semdice.envs  # noqa: E402, F401  (registers the urlb/... ids)
-from sb3_semdice import SEMDICE  # noqa: E402
-from sb3_semdice.baselines import APT  # noqa: E402
-from sb3_semdice.envs import urlb_env_id  # noqa: E402
-from sb3_semdice.evaluation import state_entropy  # noqa: E402
-from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH, SEMDICEPolicy  # noqa: E402
-from sb3_semdice.experiments.defaults import class_defaults, semdice_defaults  # noqa: E402
-from sb3_semdice.experiments.grid import (  # noqa: E402
+import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
+from sb3_semdice import SEMDICE
+from sb3_semdice.baselines import APT
+from sb3_semdice.envs import urlb_env_id
+from sb3_semdice.evaluation import state_entropy
+from sb3_semdice.experiments.defaults import semdice_defaults
+from sb3_semdice.experiments.grid import (
     GridRun,
     check_backend,
     failure_message,
@@ -78,6 +77,7 @@ from sb3_semdice.experiments.grid import (  # noqa: E402
     run_grid,
     save_json,
 )
+from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
 DOMAINS = ("walker", "quadruped", "jaco")
 METHODS = ("semdice", "apt", "random")
@@ -87,12 +87,16 @@ EVAL_SEED_OFFSET = 10_000
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=50_000, help="env-step budget of each run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    parser.add_argument("--eval-points", type=int, default=10, help="evaluations after step 0 (every budget/eval-points steps)")
+    parser.add_argument(
+        "--eval-points", type=int, default=10, help="evaluations after step 0 (every budget/eval-points steps)"
+    )
     parser.add_argument("--n-states", type=int, default=10_000, help="states per entropy evaluation")
     parser.add_argument("--entropy-k", type=int, default=12, help="neighbour of the entropy estimator")
     # The budget, the same for SEMDICE and APT.
@@ -118,7 +122,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain.json")
     parser.add_argument("--plot", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain.png")
-    parser.add_argument("--cache", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain_runs.json", help="per-run results")
+    parser.add_argument(
+        "--cache", type=Path, default=ROOT / "benchmarks" / "urlb_pretrain_runs.json", help="per-run results"
+    )
     parser.add_argument("--rerun", action="store_true", help="ignore cached runs (and overwrite them)")
     parser.add_argument(
         "--save-models",
@@ -140,7 +146,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--semdice-kwargs must be a JSON object of SEMDICE keywords, got {args.semdice_kwargs!r}.")
     if "semdice" in args.methods and "apt" in args.methods:
         for problem in unmatched_settings(args):
-            parser.error(f"{problem}: pass the same value to both (--semdice-kwargs and the APT flag), or the comparison is unfair.")
+            parser.error(
+                f"{problem}: pass the same value to both (--semdice-kwargs and the APT flag), or the comparison is unfair."
+            )
     return args
 
 
@@ -159,7 +167,9 @@ def unmatched_settings(args: argparse.Namespace) -> list[str]:
         "net_arch": (list(arch), args.net_arch),
         "state_net_arch": (list(state_arch), args.net_arch),
     }
-    return [f"SEMDICE's {name} is {mine!r}, APT's {theirs!r}" for name, (mine, theirs) in pairs.items() if mine != theirs]
+    return [
+        f"SEMDICE's {name} is {mine!r}, APT's {theirs!r}" for name, (mine, theirs) in pairs.items() if mine != theirs
+    ]
 
 
 def shared_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -258,7 +268,9 @@ def run_one(
                 with warnings.catch_warnings():
                     if args.steps > model.learning_starts:
                         # A chunk may end inside the warm-up; SEMDICE's warning is for a run that never updates.
-                        warnings.filterwarnings("ignore", message="total_timesteps=.*before any update", category=UserWarning)
+                        warnings.filterwarnings(
+                            "ignore", message="total_timesteps=.*before any update", category=UserWarning
+                        )
                     model.learn(chunk, callback=train_stats, reset_num_timesteps=i == 1)
                 train_seconds += time.perf_counter() - start
                 progress.update(chunk)
@@ -299,7 +311,9 @@ def needs_run(args: argparse.Namespace, cache: dict[str, Any], key: str, domain:
     return wants_model and not model_path(args.save_models, domain, method, seed).exists()
 
 
-def aggregate(runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]], args: argparse.Namespace) -> dict[str, Any]:
+def aggregate(
+    runs: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]], args: argparse.Namespace
+) -> dict[str, Any]:
     """The output schema: {domain: {method: {steps, entropy[step][seed], final_entropy[seed], ...}}}."""
     # Paths relative to the repository, so that the JSON does not record the folders of the machine that wrote it.
     config = {key: relative_to(value, ROOT) if isinstance(value, Path) else value for key, value in vars(args).items()}
@@ -399,7 +413,13 @@ def grid_runs(plan: list[PlannedRun], args: argparse.Namespace) -> list[GridRun]
     """:return: the planned runs that must be done (see :func:`needs_run`), as grid tasks"""
     cache = load_json(args.cache)
     return [
-        GridRun(run.key, f"{run.domain}/{run.method}/seed{run.seed}", run_one, (run.domain, run.method, run.seed, args, run.config), args.steps)
+        GridRun(
+            run.key,
+            f"{run.domain}/{run.method}/seed{run.seed}",
+            run_one,
+            (run.domain, run.method, run.seed, args, run.config),
+            args.steps,
+        )
         for run in plan
         if needs_run(args, cache, run.key, run.domain, run.method, run.seed)
     ]

@@ -22,10 +22,10 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from sb3_semdice.envs import EPISODE_STEPS, urlb_env_id  # noqa: E402
-from sb3_semdice.evaluation import DEFAULT_K, DEFAULT_N_STATES, collect_states, state_entropy  # noqa: E402
+from sb3_semdice.envs import EPISODE_STEPS, urlb_env_id
+from sb3_semdice.evaluation import DEFAULT_K, DEFAULT_N_STATES, collect_states, state_entropy
 
 OUTPUT = Path(__file__).resolve().parents[1] / "sb3_semdice" / "data" / "entropy_scales.json"
 # A dimension the random policy never moves keeps unit scale instead of an infinite one.

@@ -47,26 +47,25 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from stable_baselines3 import SAC  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback, EvalCallback  # noqa: E402
-from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
-from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
-from stable_baselines3.common.save_util import load_from_zip_file  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.save_util import load_from_zip_file
+from tqdm import tqdm
 
-from sb3_semdice import SEMDICE  # noqa: E402
-from sb3_semdice.common.aggregate import (  # noqa: E402
+from sb3_semdice import SEMDICE
+from sb3_semdice.common.aggregate import (
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
     CONFIDENCE,
     iqm_with_interval,
 )
-from sb3_semdice.envs import DOMAINS, TASKS, urlb_env_id  # noqa: E402
-from sb3_semdice.finetune import WarmStart, make_finetune_model  # noqa: E402
-from sb3_semdice.experiments.defaults import semdice_defaults  # noqa: E402
-from sb3_semdice.experiments.grid import (  # noqa: E402
+from sb3_semdice.envs import DOMAINS, TASKS, urlb_env_id
+from sb3_semdice.experiments.defaults import semdice_defaults
+from sb3_semdice.experiments.grid import (
     GridRun,
     check_backend,
     failure_message,
@@ -75,7 +74,8 @@ from sb3_semdice.experiments.grid import (  # noqa: E402
     run_grid,
     save_json,
 )
-from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH  # noqa: E402
+from sb3_semdice.finetune import WarmStart, make_finetune_model
+from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -799,7 +799,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     bootstrap = {"resamples": BOOTSTRAP_RESAMPLES, "confidence": CONFIDENCE, "seed": BOOTSTRAP_SEED}
     results = {
         "config": {**settings, "blocks": selection, "device": args.device, "bootstrap": bootstrap},
-        "warm_starts": {arm: recorded_warm_start(arm, args.warm_start) for arm in dict.fromkeys(a for _, _, a, _ in grid)},
+        "warm_starts": {
+            arm: recorded_warm_start(arm, args.warm_start) for arm in dict.fromkeys(a for _, _, a, _ in grid)
+        },
         "seconds_per_1k_steps": timing,
         "pretrain_seconds": pretrain_seconds,
         "blocks": summaries,

@@ -22,8 +22,8 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 # SEMDICE's settings before a flag existed, so that older files read right.
@@ -39,15 +39,13 @@ def semdice_settings(config: dict[str, Any]) -> dict[str, Any]:
         if not (name in ("net_arch", "state_net_arch") and value == config.get("net_arch")):
             extra[name] = value
     settings.update(extra)
-    return {
-        name: value
-        for name, value in settings.items()
-        if str(value) != str(DEFAULT_SETTINGS.get(name))
-    }
+    return {name: value for name, value in settings.items() if str(value) != str(DEFAULT_SETTINGS.get(name))}
 
 
 def label(settings: dict[str, Any]) -> str:
-    return ", ".join(f"{name.removeprefix('semdice_')}={value}" for name, value in sorted(settings.items())) or "defaults"
+    return (
+        ", ".join(f"{name.removeprefix('semdice_')}={value}" for name, value in sorted(settings.items())) or "defaults"
+    )
 
 
 def rows_of(path: Path, methods: tuple[str, ...]) -> list[dict[str, Any]]:
@@ -106,8 +104,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         names = [f"{row['method']}: {row['setting']} ({row['steps']:,} steps)" for row in mine]
         colours = ["tab:blue" if row["method"] == "semdice" else "tab:gray" for row in mine]
         ax.barh(names, [row["final"] for row in mine], color=colours)
-        ax.scatter([row["best"] for row in mine], names, color="black", marker="|", s=120, label="best after learning starts")
-        ax.scatter([row["untrained"] for row in mine], names, color="tab:red", marker="x", label="untrained actor (step 0)")
+        ax.scatter(
+            [row["best"] for row in mine], names, color="black", marker="|", s=120, label="best after learning starts"
+        )
+        ax.scatter(
+            [row["untrained"] for row in mine], names, color="tab:red", marker="x", label="untrained actor (step 0)"
+        )
         low = min(min(row["final"], row["untrained"]) for row in mine)
         ax.set_xlim(left=low - 0.05 * abs(low) - 1)
         ax.set_xlabel("state entropy of the policy, seed 0 (nats, scaled units)")

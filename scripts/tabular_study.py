@@ -35,11 +35,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from tqdm import tqdm
 
-from sb3_semdice.tabular import (  # noqa: E402
+from sb3_semdice.tabular import (
     PolicyMixture,
     TabularMDP,
     count_based,
@@ -177,9 +177,7 @@ def checkpoints(num_trajectories: int, num_points: int) -> np.ndarray:
     return np.unique(np.round(np.geomspace(1, num_trajectories, num_points)).astype(int))
 
 
-def run_method(
-    method: str, seed: int, true_mdp: TabularMDP, args: argparse.Namespace, progress: tqdm
-) -> list[float]:
+def run_method(method: str, seed: int, true_mdp: TabularMDP, args: argparse.Namespace, progress: tqdm) -> list[float]:
     """
     :return: exact state entropy in the true MDP at every checkpoint
     """

@@ -35,10 +35,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import benchmark_urlb
 import numpy as np
 from tqdm import tqdm
 
-import benchmark_urlb
 from sb3_semdice.experiments.grid import check_backend, failure_message, relative_to, run_grid, save_json
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +76,9 @@ def stage_one() -> list[dict[str, Any]]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102], help="tuning seeds (never 0-2)")
     parser.add_argument("--domains", nargs="+", choices=benchmark_urlb.DOMAINS, default=list(benchmark_urlb.DOMAINS))
     parser.add_argument("--steps", type=int, default=10_000)
@@ -144,7 +146,9 @@ def scores(finals: dict[str, dict[str, list[float]]], scale: dict[str, float]) -
     base = finals["base"]
     table = {}
     for name, per_domain in finals.items():
-        gains = {domain: (np.mean(values) - np.mean(base[domain])) / scale[domain] for domain, values in per_domain.items()}
+        gains = {
+            domain: (np.mean(values) - np.mean(base[domain])) / scale[domain] for domain, values in per_domain.items()
+        }
         worst = float(min(gains.values()))
         table[name] = {"gain": gains, "score": float(np.mean(list(gains.values()))), "eligible": worst >= -MAX_LOSS}
     return table
@@ -189,7 +193,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "cache": relative_to(args.cache, ROOT),
         },
         "arms": {
-            name: {"settings": arms[name], "semdice_kwargs": semdice_kwargs(arms[name]), "final_entropy": finals[name], **table[name]}
+            name: {
+                "settings": arms[name],
+                "semdice_kwargs": semdice_kwargs(arms[name]),
+                "final_entropy": finals[name],
+                **table[name],
+            }
             for name in arms
         },
         "best_per_knob": best,

@@ -31,9 +31,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+import finetune_study
 import numpy as np
 
-import finetune_study
 from sb3_semdice.experiments.grid import relative_to, save_json
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,12 +51,20 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[100], help="tuning seeds (never 0-2)")
-    parser.add_argument("--pretrained-dir", type=Path, required=True, help="the SEMDICE models, as finetune_study.py takes them")
+    parser.add_argument(
+        "--pretrained-dir", type=Path, required=True, help="the SEMDICE models, as finetune_study.py takes them"
+    )
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
-    parser.add_argument("--cache-dir", type=Path, default=ROOT / "logs" / "finetune_tuning", help="one study cache per variant")
-    parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "finetune_tuning" / "warm_start_tuning.json")
+    parser.add_argument(
+        "--cache-dir", type=Path, default=ROOT / "logs" / "finetune_tuning", help="one study cache per variant"
+    )
+    parser.add_argument(
+        "--output", type=Path, default=ROOT / "benchmarks" / "finetune_tuning" / "warm_start_tuning.json"
+    )
     parser.add_argument("--plot", type=Path, default=ROOT / "benchmarks" / "finetune_tuning" / "warm_start_tuning.png")
     parser.add_argument("--workers", type=int, default=1, help="runs at a time, on a local Ray (1: serially)")
     parser.add_argument(
@@ -150,7 +158,9 @@ def markdown_table(result: dict[str, Any]) -> str:
             curves = np.array(variant["normalised_returns"][task])
             cells.append(f"{curves[:, 1:].mean():.2f} / {curves[:, -1].mean():.2f}")
         lines.append(
-            f"| {name} | " + " | ".join(cells) + f" | {variant['score']:.3f} | {variant['worst']:.2f} | {variant['final']:.2f} |"
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {variant['score']:.3f} | {variant['worst']:.2f} | {variant['final']:.2f} |"
         )
     return "\n".join(lines)
 

@@ -18,14 +18,18 @@ class EpisodeMarkerEnv(gym.Env):
     :param dict_observations: Return a Dict observation with a scalar entry, as dm-control does.
     """
 
-    def __init__(self, env_id: int = 0, episode_length: int = 5, truncate: bool = False, dict_observations: bool = False):
+    def __init__(
+        self, env_id: int = 0, episode_length: int = 5, truncate: bool = False, dict_observations: bool = False
+    ):
         self.env_id = env_id
         self.episode_length = episode_length
         self.truncate = truncate
         self.dict_observations = dict_observations
         box = spaces.Box(-np.inf, np.inf, (3,), np.float32)
         self.observation_space = (
-            spaces.Dict({"marker": box, "scalar": spaces.Box(-np.inf, np.inf, (), np.float32)}) if dict_observations else box
+            spaces.Dict({"marker": box, "scalar": spaces.Box(-np.inf, np.inf, (), np.float32)})
+            if dict_observations
+            else box
         )
         self.action_space = spaces.Box(-1, 1, (2,), np.float32)
         self.episode = -1

@@ -103,7 +103,9 @@ def test_small_learning_starts_warns():
 
 def test_learn_without_any_update_warns():
     model = SEMDICE("MlpPolicy", ENV, **{**TINY, "learning_starts": 100})
-    with pytest.warns(UserWarning, match="total_timesteps=50 ends at env step 50, before any update.*learning_starts=100"):
+    with pytest.warns(
+        UserWarning, match="total_timesteps=50 ends at env step 50, before any update.*learning_starts=100"
+    ):
         model.learn(50)
     assert model._n_updates == 0
     # Continued: 50 + 50 steps still stop at learning_starts.
@@ -285,10 +287,19 @@ def test_zoo_train_without_any_update_warns(untrained_walker):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["train", "--algo", "semdice", "--env", ENV, "-n", "10", "--hyperparams", "gamma:1.5"], "gamma must be in (0, 1], got 1.5"),
+        (
+            ["train", "--algo", "semdice", "--env", ENV, "-n", "10", "--hyperparams", "gamma:1.5"],
+            "gamma must be in (0, 1], got 1.5",
+        ),
         (["train", "--algo", "semdice", "--env", "NoSuchEnv-v0", "-n", "10"], "NoSuchEnv-v0 not found"),
-        (["train", "--algo", "sac", "--env", ENV, "-n", "10", "--pretrained", "missing.zip"], "--pretrained missing.zip: no such file"),
-        (["enjoy", "--algo", "semdice", "--env", ENV, "-f", "no_logs", "--no-render"], "no_logs/semdice folder was not found"),
+        (
+            ["train", "--algo", "sac", "--env", ENV, "-n", "10", "--pretrained", "missing.zip"],
+            "--pretrained missing.zip: no such file",
+        ),
+        (
+            ["enjoy", "--algo", "semdice", "--env", ENV, "-f", "no_logs", "--no-render"],
+            "no_logs/semdice folder was not found",
+        ),
     ],
 )
 def test_zoo_user_errors_are_one_line(tmp_path, args, message):
@@ -297,7 +308,9 @@ def test_zoo_user_errors_are_one_line(tmp_path, args, message):
 
 def test_zoo_record_video_without_opengl_advises_mujoco_gl_egl(untrained_walker):
     folder, _ = untrained_walker
-    result = _zoo("record_video", "--algo", "semdice", "--env", WALKER, "-f", "logs", "-n", "5", "-o", "videos", cwd=folder)
+    result = _zoo(
+        "record_video", "--algo", "semdice", "--env", WALKER, "-f", "logs", "-n", "5", "-o", "videos", cwd=folder
+    )
     _assert_one_line_error(result, "MUJOCO_GL=disable gives none")
     assert "Set MUJOCO_GL=egl" in result.stderr
 

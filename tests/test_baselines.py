@@ -10,15 +10,13 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from script_modules import load_script
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 
 import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
-
 from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
-
-from script_modules import load_script
 
 TINY = {"learning_starts": 100, "batch_size": 32, "knn_k": 4, "policy_kwargs": {"net_arch": [16, 16]}}
 
@@ -187,9 +185,19 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     assert "| walker |" in capsys.readouterr().out
     runs = json.loads(cache.read_text())
     assert len(runs) == 3
-    semdice, apt = (next(run["config"] for key, run in runs.items() if f"/{method}/" in key) for method in ("semdice", "apt"))
+    semdice, apt = (
+        next(run["config"] for key, run in runs.items() if f"/{method}/" in key) for method in ("semdice", "apt")
+    )
     # SEMDICE gets the budget and what --semdice-kwargs replaces, nothing else: its class defaults do the rest.
-    assert set(semdice["model"]) == {"buffer_size", "learning_starts", "train_freq", "gradient_steps", "knn_k", "batch_size", "policy_kwargs"}
+    assert set(semdice["model"]) == {
+        "buffer_size",
+        "learning_starts",
+        "train_freq",
+        "gradient_steps",
+        "knn_k",
+        "batch_size",
+        "policy_kwargs",
+    }
     for shared in ("learning_starts", "train_freq", "buffer_size", "batch_size"):
         assert semdice["model"][shared] == apt["model"][shared]
     assert semdice["model"]["policy_kwargs"]["net_arch"] == apt["model"]["policy_kwargs"]["net_arch"] == [16, 16]
@@ -269,5 +277,8 @@ def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
             "untrained": 10.0, "final": 11.0, "best": 12.0, "file": str(folder / "walker_named_wrongly.json"),
         }
     ]  # fmt: skip
-    assert "| walker | semdice | actor_std=0.2, alpha=2.0, knn_dim=3 | 100 | 11.0 | 12.0 | 10.0 |" in capsys.readouterr().out
+    assert (
+        "| walker | semdice | actor_std=0.2, alpha=2.0, knn_dim=3 | 100 | 11.0 | 12.0 | 10.0 |"
+        in capsys.readouterr().out
+    )
     assert (tmp_path / "ablations.png").stat().st_size > 5_000

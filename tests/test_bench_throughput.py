@@ -26,7 +26,9 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
         per_round = row[f"{prefix}ratio_per_round"]
         assert len(per_round) == rounds and all(ratio > 0 for ratio in per_round)
     name = bench.TWIN_Q_HEADS
-    assert row["twin_q_heads_ratio"] == pytest.approx(row["median_steps_per_second"][name] / row["median_steps_per_second"]["SAC"])
+    assert row["twin_q_heads_ratio"] == pytest.approx(
+        row["median_steps_per_second"][name] / row["median_steps_per_second"]["SAC"]
+    )
 
     curve = report["cost_curve"]
     assert [point["batch_size"] for point in curve["vs_batch_size"]] == report["config"]["curve_batch_sizes"]
@@ -87,9 +89,19 @@ def test_breakdown_alternates_sac_and_semdice_in_rounds(bench, monkeypatch):
         return updates_per_second(model, batch_size, updates)
 
     monkeypatch.setattr(bench, "updates_per_second", recording)
-    args = bench.argparse.Namespace(**{**bench.QUICK, "batch_sizes": [16], "curve_batch_obs_size": 3, "hidden": 8,
-                                       "curve_rounds": 3, "curve_updates": 2, "seed": 0, "device": "cpu",
-                                       "prefill_batches": bench.PREFILL_BATCHES})
+    args = bench.argparse.Namespace(
+        **{
+            **bench.QUICK,
+            "batch_sizes": [16],
+            "curve_batch_obs_size": 3,
+            "hidden": 8,
+            "curve_rounds": 3,
+            "curve_updates": 2,
+            "seed": 0,
+            "device": "cpu",
+            "prefill_batches": bench.PREFILL_BATCHES,
+        }
+    )
     (row,) = bench.measure_breakdown(args)
     assert timed == [("SAC", 2), ("SEMDICE", 2)] * 3
     assert row["updates"] == 6 and row["sac_ms_per_update"] > 0

@@ -19,7 +19,14 @@ def _collect(env_kwargs, buffer_size=10_000, steps=300, initial_state="p0", **mo
     env = DummyVecEnv([lambda kw=kw: EpisodeMarkerEnv(**kw) for kw in env_kwargs])
     policy = "MultiInputPolicy" if env_kwargs[0].get("dict_observations") else "MlpPolicy"
     model = SEMDICE(
-        policy, env, buffer_size=buffer_size, learning_starts=10**9, batch_size=16, seed=0, initial_state=initial_state, **model_kwargs
+        policy,
+        env,
+        buffer_size=buffer_size,
+        learning_starts=10**9,
+        batch_size=16,
+        seed=0,
+        initial_state=initial_state,
+        **model_kwargs,
     )
     model.learn(steps)
     return model
@@ -49,7 +56,9 @@ def _assert_initial_observations_match(observations, initial):
 
 @pytest.mark.parametrize("truncate", [False, True])
 def test_two_envs_with_unequal_episode_lengths(truncate):
-    model = _collect([dict(env_id=0, episode_length=3, truncate=truncate), dict(env_id=1, episode_length=7, truncate=truncate)])
+    model = _collect(
+        [dict(env_id=0, episode_length=3, truncate=truncate), dict(env_id=1, episode_length=7, truncate=truncate)]
+    )
     observations, initial = _stored(model)
     assert observations[..., 1].max() > 10  # many episodes seen
     _assert_initial_observations_match(observations, initial)
@@ -65,7 +74,12 @@ def test_buffer_wrap_around_keeps_each_transition_with_its_episode():
 
 
 def test_dict_observations_with_scalar_entries():
-    model = _collect([dict(env_id=0, episode_length=4, dict_observations=True), dict(env_id=1, episode_length=6, dict_observations=True)])
+    model = _collect(
+        [
+            dict(env_id=0, episode_length=4, dict_observations=True),
+            dict(env_id=1, episode_length=6, dict_observations=True),
+        ]
+    )
     assert isinstance(model.replay_buffer, DictDICEReplayBuffer)
     observations, initial = _stored(model)
     _assert_initial_observations_match(observations, initial)
@@ -74,7 +88,9 @@ def test_dict_observations_with_scalar_entries():
     batch = model.replay_buffer.sample(32)
     assert isinstance(batch, DictDICEReplayBufferSamples)
     assert batch.initial_observations["scalar"].shape == (32,)
-    np.testing.assert_array_equal(batch.initial_observations["marker"][:, 1].numpy(), batch.observations["marker"][:, 1].numpy())
+    np.testing.assert_array_equal(
+        batch.initial_observations["marker"][:, 1].numpy(), batch.observations["marker"][:, 1].numpy()
+    )
 
 
 def test_samples_carry_initial_observations_and_mask_only_terminations():
@@ -169,7 +185,9 @@ def test_buffer_without_initial_observations_is_sb3s():
     with pytest.raises(TypeError, match="store_initial_observations must be a bool"):
         DICEReplayBuffer(10, buffer.observation_space, buffer.action_space, store_initial_observations="yes")
     with pytest.raises(ValueError, match="do not pass store_initial_observations=False"):
-        SEMDICE("MlpPolicy", "Pendulum-v1", initial_state="p0", replay_buffer_kwargs=dict(store_initial_observations=False))
+        SEMDICE(
+            "MlpPolicy", "Pendulum-v1", initial_state="p0", replay_buffer_kwargs=dict(store_initial_observations=False)
+        )
 
 
 @pytest.mark.parametrize("obs_size, action_size", [(24, 6), (78, 12)])  # walker, quadruped

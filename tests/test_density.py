@@ -5,14 +5,14 @@ import pytest
 import torch as th
 
 from sb3_semdice.common.density import (
-    _k_smallest,
-    _squared_knn,
     RunningMean,
     RunningRMS,
     RunningStd,
+    _k_smallest,
+    _squared_knn,
+    inverse_intrinsic_dimension,
     knn_distances,
     knn_log_density,
-    inverse_intrinsic_dimension,
     kozachenko_leonenko_entropy,
     log_unit_ball_volume,
 )
@@ -66,7 +66,9 @@ def test_search_among_distinct_points_matches_the_masked_search(rows):
     centred = points - points.mean(dim=0)
     masked = _squared_knn(centred, None, 6, chunk_size=64, exclude_duplicates=True).clamp_min(0).sqrt()
     th.testing.assert_close(distances, masked)
-    np.testing.assert_allclose(knn_distances(points, 6, exclude_duplicates=True, chunk_size=7).numpy(), distances.numpy())
+    np.testing.assert_allclose(
+        knn_distances(points, 6, exclude_duplicates=True, chunk_size=7).numpy(), distances.numpy()
+    )
 
 
 def test_points_with_fewer_distinct_others_than_k_get_the_largest_distance():

@@ -20,12 +20,11 @@ from pathlib import Path
 
 import optuna
 import pytest
+from script_modules import load_script
 from tqdm import tqdm
 
 from sb3_semdice.experiments import grid
 from sb3_semdice.experiments.grid import GridRun, load_json, merge_json, relative_to, run_grid
-
-from script_modules import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 # PostgreSQL refuses to run as root (CI's user): the test server then runs as this one.
@@ -129,7 +128,11 @@ def test_two_workers_share_one_postgresql_study(postgres_url, tmp_path):
     workers = [
         subprocess.Popen(
             [sys.executable, "-m", "sb3_semdice.zoo", *command[1:], "--seed", str(seed), "-f", f"worker{seed}"],
-            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )  # fmt: skip
         for seed in (1, 2)
     ]
@@ -302,7 +305,11 @@ def test_finetune_study_grid_on_ray(local_ray, tmp_path):
 
     (folder,) = (tmp_path / "cache").iterdir()
     # Pre-training ran first, on a worker; fine-tuning from it found its model.
-    assert set(load_json(folder / "runs.json")) == {"walker/pretrain/seed0", "walker/stand/scratch/seed0", "walker/stand/plain/seed0"}
+    assert set(load_json(folder / "runs.json")) == {
+        "walker/pretrain/seed0",
+        "walker/stand/scratch/seed0",
+        "walker/stand/plain/seed0",
+    }
     assert study.pretrained_path(folder, "walker", 0).exists()
     assert json.loads((tmp_path / "study.json").read_text()) == json.loads(json.dumps(results))
     assert {run["arm"] for run in results["runs"]} == {"scratch", "plain"}

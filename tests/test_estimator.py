@@ -132,7 +132,13 @@ def test_dual_state_entropy_is_in_fixed_units(knn_standardize):
     points = _gaussian_batch()
 
     def entropy_with_uniform_weights(batch: th.Tensor) -> float:
-        model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_standardize=knn_standardize, knn_k=6, **{**TINY, "batch_size": 256, "learning_starts": 256})
+        model = SEMDICE(
+            "MlpPolicy",
+            "Pendulum-v1",
+            knn_standardize=knn_standardize,
+            knn_k=6,
+            **{**TINY, "batch_size": 256, "learning_starts": 256},
+        )
         density = model._log_density(batch)
         return float(weighted_entropy(th.zeros(len(batch)), density.fixed_units_log_density))
 
@@ -214,7 +220,9 @@ def test_ent_coef_is_tuned_by_default_and_fixed_at_the_information_projection_we
 
 @pytest.mark.parametrize("gradient_steps, train_freq", [(2, 1), (-1, 4)])
 def test_gsde_with_several_gradient_steps_per_call(gradient_steps, train_freq):
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", use_sde=True, gradient_steps=gradient_steps, train_freq=train_freq, **TINY)
+    model = SEMDICE(
+        "MlpPolicy", "Pendulum-v1", use_sde=True, gradient_steps=gradient_steps, train_freq=train_freq, **TINY
+    )
     model.learn(96)
     expected_updates = 2 * (96 - 64) if gradient_steps == 2 else 96 - 64
     assert model._n_updates == expected_updates

@@ -28,7 +28,9 @@ TINY_ENV = "Pendulum-v1"
 
 
 def _tiny_sac(seed: int = 0) -> SAC:
-    return SAC("MlpPolicy", TINY_ENV, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=seed)
+    return SAC(
+        "MlpPolicy", TINY_ENV, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=seed
+    )
 
 
 # Sample sizes and tolerances: with N = 5000 and k = 12, the estimator's error over repeated draws was
@@ -146,7 +148,14 @@ def test_callback_logs_state_entropy(tmp_path):
     model.set_logger(configure(str(tmp_path), ["csv"]))
     folder = tmp_path / "eval"
     callback = EntropyEvalCallback(
-        env_id=TINY_ENV, eval_freq=200, n_states=200, k=5, scale="none", best_model_save_path=str(folder), log_path=str(folder), verbose=0
+        env_id=TINY_ENV,
+        eval_freq=200,
+        n_states=200,
+        k=5,
+        scale="none",
+        best_model_save_path=str(folder),
+        log_path=str(folder),
+        verbose=0,
     )
     model.learn(400, callback=callback)
     assert callback.timesteps == [200, 400]
@@ -155,7 +164,9 @@ def test_callback_logs_state_entropy(tmp_path):
     evaluations = np.load(folder / "evaluations.npz")
     assert evaluations["timesteps"].tolist() == [200, 400]
     assert evaluations["state_entropy"].tolist() == callback.entropies
-    assert SAC.load(folder / "best_model.zip", buffer_size=1).num_timesteps == 200 + 200 * int(np.argmax(callback.entropies))
+    assert SAC.load(folder / "best_model.zip", buffer_size=1).num_timesteps == 200 + 200 * int(
+        np.argmax(callback.entropies)
+    )
     lines = (tmp_path / "progress.csv").read_text().splitlines()
     header = lines[0].split(",")
     column = header.index("eval/state_entropy")
@@ -165,7 +176,12 @@ def test_callback_logs_state_entropy(tmp_path):
 
 def test_callback_defaults_to_training_env_and_semdice():
     model = SEMDICE(
-        "MlpPolicy", TINY_ENV, learning_starts=50, batch_size=32, policy_kwargs={"net_arch": [16, 16], "state_net_arch": [16]}, seed=0
+        "MlpPolicy",
+        TINY_ENV,
+        learning_starts=50,
+        batch_size=32,
+        policy_kwargs={"net_arch": [16, 16], "state_net_arch": [16]},
+        seed=0,
     )
     callback = EntropyEvalCallback(eval_freq=150, n_states=200, k=5, scale="none", verbose=0)
     model.learn(300, callback=callback)
@@ -186,5 +202,7 @@ def test_shipped_random_policy_entropy_reproduces():
     for domain in ("walker", "quadruped"):
         entry = load_entropy_scales()["domains"][domain]
         reference = entry["random_policy_entropy"]
-        value = state_entropy(None, entry["env_id"], n_states=reference["n_states"], k=reference["k"], seed=reference["seed"])
+        value = state_entropy(
+            None, entry["env_id"], n_states=reference["n_states"], k=reference["k"], seed=reference["seed"]
+        )
         assert value == pytest.approx(reference["value"], abs=1e-3)

@@ -37,7 +37,9 @@ def _all_finite(model: SEMDICE) -> bool:
 def test_nan_observation_is_reported_when_collected(seed, tmp_path):
     nan_step = int(np.random.default_rng(seed).integers(10, 150))
     model = SEMDICE("MlpPolicy", NaNAtStep(gym.make("Pendulum-v1"), nan_step), **TINY)
-    with pytest.raises(FloatingPointError, match=rf"observation from the env of env 0 holds NaN or inf at env step {nan_step}"):
+    with pytest.raises(
+        FloatingPointError, match=rf"observation from the env of env 0 holds NaN or inf at env step {nan_step}"
+    ):
         model.learn(200)
     assert _all_finite(model)
     model.save(tmp_path / "model.zip")
@@ -70,7 +72,9 @@ def test_nan_batch_in_a_middle_gradient_step_changes_no_weight(bad_call):
 
     model.replay_buffer.sample = sample_with_a_nan_batch
     updates_before = model._n_updates
-    with pytest.raises(FloatingPointError, match=rf"batch's observations is nan at update {updates_before + bad_call + 1} "):
+    with pytest.raises(
+        FloatingPointError, match=rf"batch's observations is nan at update {updates_before + bad_call + 1} "
+    ):
         model.train(gradient_steps=4, batch_size=32)
     # The good steps before the bad one went through; the bad one changed nothing.
     assert model._n_updates == updates_before + bad_call

@@ -380,7 +380,9 @@ def test_anchor_weight_and_actor_learning_rate_follow_their_schedules():
 
 @pytest.mark.parametrize("algo, anchor", [("sac", "mean"), ("sac", "kl"), ("td3", "mean")])
 def test_anchor_is_applied_logged_and_decays(semdice, algo, anchor):
-    warm_start = WarmStart(critic_warmup_steps=0, anchor=anchor, anchor_weight=2.0, anchor_steps=40, actor_lr_ramp_steps=8)
+    warm_start = WarmStart(
+        critic_warmup_steps=0, anchor=anchor, anchor_weight=2.0, anchor_steps=40, actor_lr_ramp_steps=8
+    )
     model = _warm_model(semdice, algo, warm_start, learning_rate=1e-2)
     model.learn(FAST["learning_starts"] + 10)
     values = model.logger.name_to_value
@@ -417,7 +419,9 @@ def test_saved_warm_start_model_loads_with_the_base_class(semdice, tmp_path, alg
     assert type(loaded) is base
     assert not {"warm_start", "pretrained_actor", "_actor_updates"} & set(vars(loaded))
     observations = _sample(semdice.observation_space)
-    np.testing.assert_array_equal(_deterministic_actions(loaded, observations), _deterministic_actions(model, observations))
+    np.testing.assert_array_equal(
+        _deterministic_actions(loaded, observations), _deterministic_actions(model, observations)
+    )
     assert warm_class.load(tmp_path / "model.zip").warm_start is None
 
 
@@ -464,7 +468,16 @@ def test_exploration_matches_the_pretrained_actor(semdice):
 
 def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_path, capsys):
     argv = ["--pretrained", str(semdice_zip), "--algo", "td3", "--env", "Pendulum-v1", "-n", "60", "--eval-freq", "60"]
-    argv += ["--eval-episodes", "1", "-f", str(tmp_path), "-params", "learning_starts:50", "batch_size:32", "--no-warm-start"]
+    argv += [
+        "--eval-episodes",
+        "1",
+        "-f",
+        str(tmp_path),
+        "-params",
+        "learning_starts:50",
+        "batch_size:32",
+        "--no-warm-start",
+    ]
     main(argv)
     out = capsys.readouterr().out
     assert "settings (td3.yml's 'Pendulum-v1' entry, then --hyperparams; the rest SB3's defaults):" in out
@@ -480,7 +493,10 @@ def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_pat
     [
         (["--anchor-weight", "-1"], "error: WarmStart anchor_weight must be a finite number >= 0, not -1.0."),
         (["--no-warm-start", "--anchor", "kl"], "error: --no-warm-start turns the warm start off: drop --anchor"),
-        (["-params", "unknown_setting:1"], "error: SAC.__init__() got an unexpected keyword argument 'unknown_setting'"),
+        (
+            ["-params", "unknown_setting:1"],
+            "error: SAC.__init__() got an unexpected keyword argument 'unknown_setting'",
+        ),
         (["-conf", "missing.yml"], "error: No hyperparameter file missing.yml"),
     ],
 )

@@ -7,13 +7,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from script_modules import load_script
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.common.aggregate import interquartile_mean, iqm_with_interval, stratified_resamples
-from sb3_semdice.finetune import WarmStart
 from sb3_semdice.experiments.grid import load_json
-
-from script_modules import load_script
+from sb3_semdice.finetune import WarmStart
 
 study = load_script("finetune_study")
 
@@ -262,7 +261,16 @@ def _argv(tmp_path, pretrained_dir):
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrained-dir", str(pretrained_dir)]
     argv += ["--pretrain-steps", str(PRETRAIN_STEPS), "--finetune-steps", "300", "--eval-every", "150"]
     argv += ["--learning-starts", "100", "--eval-episodes", "walker=1", "--net-width", str(WIDTH), "--batch-size", "32"]
-    argv += ["--ablation-arms", "warm-anchor", "--ablation-tasks", "walker/stand", "--ablation-seeds", "0", "--device", "cpu"]
+    argv += [
+        "--ablation-arms",
+        "warm-anchor",
+        "--ablation-tasks",
+        "walker/stand",
+        "--ablation-seeds",
+        "0",
+        "--device",
+        "cpu",
+    ]
     argv += ["--out", str(tmp_path / "study.json"), "--figure", str(tmp_path / "study.png")]
     return argv + ["--cache-dir", str(tmp_path / "cache")]
 

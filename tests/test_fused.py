@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import EpisodeMarkerEnv
 from stable_baselines3 import SAC
 from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
@@ -16,7 +17,6 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
-from helpers import EpisodeMarkerEnv
 from sb3_semdice import SEMDICE
 from sb3_semdice.finetune import make_finetune_model
 from sb3_semdice.semdice.dual import dual_terms
@@ -168,7 +168,9 @@ def test_update_gives_the_losses_and_gradients_of_separate_heads(case):
 
 
 def test_heads_compute_sb3_critics_q_values():
-    model = SEMDICE("MultiInputPolicy", EpisodeMarkerEnv(dict_observations=True), policy_kwargs={**ARCH, "n_critics": 2}, **FAST)
+    model = SEMDICE(
+        "MultiInputPolicy", EpisodeMarkerEnv(dict_observations=True), policy_kwargs={**ARCH, "n_critics": 2}, **FAST
+    )
     sb3_critic = _sb3_critic(model)
     observations = {"marker": th.randn(7, 3), "scalar": th.randn(7, 1)}
     actions = th.rand(7, 2) * 2 - 1
@@ -190,7 +192,9 @@ def _old_layout(state: dict[str, th.Tensor], prefix: str = "critic.") -> dict[st
             continue
         position, kind = key[len(f"{prefix}layers.") :].split(".")
         for index, member in enumerate(value):
-            old[f"{prefix}qf{index}.{2 * int(position)}.{kind}"] = member.t().clone() if kind == "weight" else member[0].clone()
+            old[f"{prefix}qf{index}.{2 * int(position)}.{kind}"] = (
+                member.t().clone() if kind == "weight" else member[0].clone()
+            )
     return old
 
 
@@ -254,7 +258,12 @@ def test_model_saved_while_two_heads_were_the_default_loads_with_two(tmp_path, s
         for key, value in model.policy.state_dict().items():
             th.testing.assert_close(loaded.policy.state_dict()[key], value, atol=0, rtol=0, msg=key)
     # policy_kwargs that name the head count are taken as they are.
-    assert SEMDICE.load(tmp_path / "saved.zip", custom_objects={"policy_kwargs": {**ARCH, "n_critics": 2}}).critic.n_critics == 2
+    assert (
+        SEMDICE.load(
+            tmp_path / "saved.zip", custom_objects={"policy_kwargs": {**ARCH, "n_critics": 2}}
+        ).critic.n_critics
+        == 2
+    )
 
 
 def test_one_q_head_is_the_default():

@@ -169,7 +169,9 @@ def test_save_load_gives_the_same_actions(tmp_path):
     model.save(tmp_path / "semdice.zip")
     loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
     observations = np.random.default_rng(0).uniform(-1, 1, (50, 3)).astype(np.float32)
-    np.testing.assert_array_equal(model.predict(observations, deterministic=True)[0], loaded.predict(observations, deterministic=True)[0])
+    np.testing.assert_array_equal(
+        model.predict(observations, deterministic=True)[0], loaded.predict(observations, deterministic=True)[0]
+    )
     assert th.equal(_parameters(model), _parameters(loaded))
     assert loaded.log_alpha.item() == pytest.approx(model.log_alpha.item())
     assert float(loaded.policy.distance_rms.rms) == pytest.approx(float(model.policy.distance_rms.rms))

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from script_modules import load_script
 
 from sb3_semdice.tabular import (
     PolicyMixture,
@@ -30,8 +31,6 @@ from sb3_semdice.tabular import (
     state_occupancy,
     uniform_policy,
 )
-
-from script_modules import load_script
 
 NUM_STATES, NUM_ACTIONS, GAMMA = 20, 4, 0.95
 SEEDS = (0, 1, 2)
@@ -269,9 +268,7 @@ def test_optimal_sem_beats_random_policies():
 
 def test_proposition_3_1_optimal_sem_policy_is_stochastic():
     mdp = _fork_mdp()
-    deterministic = [
-        np.eye(2)[list(actions)] for actions in itertools.product(range(2), repeat=mdp.num_states)
-    ]
+    deterministic = [np.eye(2)[list(actions)] for actions in itertools.product(range(2), repeat=mdp.num_states)]
     best_deterministic = max(entropy(state_occupancy(mdp, policy)) for policy in deterministic)
     policy, optimal_entropy = optimal_sem(mdp)
     assert optimal_entropy > best_deterministic + 0.5

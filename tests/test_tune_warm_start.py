@@ -3,10 +3,9 @@
 import json
 
 import pytest
+from script_modules import load_script
 
 from sb3_semdice import SEMDICE
-
-from script_modules import load_script
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +43,26 @@ def test_a_tiny_tuning_runs_each_variant_through_the_study_and_chooses_the_best(
         policy_kwargs=dict(net_arch=[16, 16], state_net_arch=[16, 16]), seed=100,
     )  # fmt: skip
     model.learn(150).save(models / "walker_semdice_seed100.zip")
-    study_args = ["--pretrain-steps", "150", "--finetune-steps", "200", "--eval-every", "100", "--learning-starts", "50"]
+    study_args = [
+        "--pretrain-steps",
+        "150",
+        "--finetune-steps",
+        "200",
+        "--eval-every",
+        "100",
+        "--learning-starts",
+        "50",
+    ]
     study_args += ["--eval-episodes", "walker=1", "--net-width", "16", "--batch-size", "16", "--device", "cpu"]
     argv = ["--pretrained-dir", str(models), "--variants", "base", "anchor20k", "--cache-dir", str(tmp_path / "cache")]
-    argv += ["--output", str(tmp_path / "tuning.json"), "--plot", str(tmp_path / "tuning.png"), "--study-args", *study_args]
+    argv += [
+        "--output",
+        str(tmp_path / "tuning.json"),
+        "--plot",
+        str(tmp_path / "tuning.png"),
+        "--study-args",
+        *study_args,
+    ]
     result = tune.main(argv)
 
     assert json.loads((tmp_path / "tuning.json").read_text()) == json.loads(json.dumps(result))
@@ -56,5 +71,7 @@ def test_a_tiny_tuning_runs_each_variant_through_the_study_and_chooses_the_best(
     for name, variant in result["variants"].items():
         assert variant["warm_start"]["anchor_steps"] == tune.VARIANTS[name]["anchor_steps"]
         assert set(variant["normalised_returns"]) == set(tune.TASKS)
-        assert all(curve[0] == 1.0 and len(curve) == 3 for curves in variant["normalised_returns"].values() for curve in curves)
+        assert all(
+            curve[0] == 1.0 and len(curve) == 3 for curves in variant["normalised_returns"].values() for curve in curves
+        )
     assert result["chosen"] == max(result["variants"], key=lambda name: result["variants"][name]["score"])

@@ -3,7 +3,6 @@
 import json
 
 import pytest
-
 from script_modules import load_script
 
 

@@ -40,7 +40,9 @@ WALKER = "urlb/walker-pretrain-v0"
 WALKER_NAME = "urlb-walker-pretrain-v0"
 
 
-def run(*args: str, cwd: Path, timeout: int = 120, command: list[str] = ZOO, **env_vars: str) -> subprocess.CompletedProcess:
+def run(
+    *args: str, cwd: Path, timeout: int = 120, command: list[str] = ZOO, **env_vars: str
+) -> subprocess.CompletedProcess:
     """Run the command line in ``cwd``; fail with its output unless it succeeds."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "disable", **env_vars}
     result = subprocess.run([*command, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
@@ -50,7 +52,9 @@ def run(*args: str, cwd: Path, timeout: int = 120, command: list[str] = ZOO, **e
 
 def start(*args: str, cwd: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "disable"}
-    return subprocess.Popen([*ZOO, *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [*ZOO, *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def read_report(folder: Path) -> list[dict]:
@@ -77,7 +81,23 @@ def pendulum_run(tmp_path_factory) -> Path:
 def walker_run(tmp_path_factory) -> Path:
     """A tiny SEMDICE run on URLB walker's pre-training id; the folder it ran in."""
     folder = tmp_path_factory.mktemp("walker")
-    run("train", "--algo", "semdice", "--env", WALKER, "-n", "300", "-f", "logs", "--seed", "0", "--eval-freq", "-1", *TINY, cwd=folder)
+    run(
+        "train",
+        "--algo",
+        "semdice",
+        "--env",
+        WALKER,
+        "-n",
+        "300",
+        "-f",
+        "logs",
+        "--seed",
+        "0",
+        "--eval-freq",
+        "-1",
+        *TINY,
+        cwd=folder,
+    )
     return folder
 
 
@@ -99,7 +119,20 @@ def test_train_semdice_pendulum(pendulum_run):
 
 def test_enjoy_load_best_after_eval_freq(pendulum_run):
     # The entropy evaluation kept best_model.zip where rl_zoo3's own evaluation keeps it.
-    result = run("enjoy", "--algo", "semdice", "--env", "Pendulum-v1", "-f", "logs", "--load-best", "--no-render", "-n", "10", cwd=pendulum_run)
+    result = run(
+        "enjoy",
+        "--algo",
+        "semdice",
+        "--env",
+        "Pendulum-v1",
+        "-f",
+        "logs",
+        "--load-best",
+        "--no-render",
+        "-n",
+        "10",
+        cwd=pendulum_run,
+    )
     assert "Loading logs/semdice/Pendulum-v1_1/best_model.zip" in result.stdout
 
 
@@ -108,10 +141,14 @@ def test_train_and_enjoy_urlb_pretraining(walker_run):
     assert (run_dir / f"{WALKER_NAME}.zip").is_file()
     config = yaml.load((run_dir / WALKER_NAME / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
     # The paper's budget from hyperparams/semdice.yml, where the command line did not override it.
-    assert config["learning_rate"] == 1e-4 and config["train_freq"] == 2 and "f_divergence" not in config  # the class default
+    assert (
+        config["learning_rate"] == 1e-4 and config["train_freq"] == 2 and "f_divergence" not in config
+    )  # the class default
     assert config["n_timesteps"] == 2e6
 
-    result = run("enjoy", "--algo", "semdice", "--env", WALKER, "-f", "logs", "--no-render", "-n", "1000", cwd=walker_run)
+    result = run(
+        "enjoy", "--algo", "semdice", "--env", WALKER, "-f", "logs", "--no-render", "-n", "1000", cwd=walker_run
+    )
     assert f"Loading logs/semdice/{WALKER_NAME}_1/{WALKER_NAME}.zip" in result.stdout
     # One whole reward-free episode.
     assert "Mean reward: 0.00 +/- 0.00" in result.stdout
@@ -139,9 +176,33 @@ def test_two_workers_share_one_study(tmp_path):
     storage = tmp_path / "study.log"
     workers = [
         start(
-            "train", "--algo", "semdice", "--env", "Pendulum-v1", "-n", "200", "-f", f"worker{seed}", "--seed", str(seed),
-            "--num-threads", "1", "-optimize", "--storage", str(storage), "--study-name", "pendulum", "--n-trials", "2",
-            "--n-evaluations", "1", "--eval-episodes", "1", "--no-optim-plots", "--hyperparams", "learning_starts:100",
+            "train",
+            "--algo",
+            "semdice",
+            "--env",
+            "Pendulum-v1",
+            "-n",
+            "200",
+            "-f",
+            f"worker{seed}",
+            "--seed",
+            str(seed),
+            "--num-threads",
+            "1",
+            "-optimize",
+            "--storage",
+            str(storage),
+            "--study-name",
+            "pendulum",
+            "--n-trials",
+            "2",
+            "--n-evaluations",
+            "1",
+            "--eval-episodes",
+            "1",
+            "--no-optim-plots",
+            "--hyperparams",
+            "learning_starts:100",
             cwd=tmp_path,
         )  # fmt: skip
         for seed in (1, 2)
@@ -151,7 +212,8 @@ def test_two_workers_share_one_study(tmp_path):
         assert worker.returncode == 0, output[-3000:]
 
     study = optuna.load_study(
-        study_name="pendulum", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage)))
+        study_name="pendulum",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))),
     )
     assert sorted(trial.number for trial in study.trials) == [0, 1, 2, 3]
     assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials)
@@ -190,7 +252,22 @@ def test_finetune_refuses_a_different_actor(pendulum_run, tmp_path):
     pretrained = pendulum_run / "logs" / "semdice" / "Pendulum-v1_1" / "Pendulum-v1.zip"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     # sac.yml's Pendulum actor is [64, 64]; the pre-trained one [32, 32].
-    command = [*ZOO, "train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "100", "-f", "logs", "--eval-freq", "-1", "--pretrained", str(pretrained)]
+    command = [
+        *ZOO,
+        "train",
+        "--algo",
+        "sac",
+        "--env",
+        "Pendulum-v1",
+        "-n",
+        "100",
+        "-f",
+        "logs",
+        "--eval-freq",
+        "-1",
+        "--pretrained",
+        str(pretrained),
+    ]
     result = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
     assert "net_arch differs: SEMDICE's is [32, 32], the SAC model's [64, 64]" in result.stderr
@@ -203,10 +280,20 @@ class _AlwaysPrune(optuna.pruners.BasePruner):
 
 
 def test_trial_callback_reports_the_entropy_and_prunes():
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", learning_starts=1000, batch_size=32, buffer_size=1000, seed=0, policy_kwargs={"net_arch": [16]})
+    model = SEMDICE(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=1000,
+        batch_size=32,
+        buffer_size=1000,
+        seed=0,
+        policy_kwargs={"net_arch": [16]},
+    )
     study = optuna.create_study(direction="maximize", pruner=_AlwaysPrune())
     trial = study.ask()
-    callback = EntropyTrialEvalCallback(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), trial, n_eval_episodes=1, eval_freq=10)
+    callback = EntropyTrialEvalCallback(
+        DummyVecEnv([lambda: gym.make("Pendulum-v1")]), trial, n_eval_episodes=1, eval_freq=10
+    )
     model.learn(50, callback=callback)
     # Pruned at the first evaluation, which stopped training.
     assert callback.is_pruned and model.num_timesteps == 10
@@ -223,7 +310,11 @@ def test_sampler_builds_a_semdice_model():
     trial = optuna.trial.FixedTrial(params)
     hyperparams = sample_semdice_params(trial, n_actions=1, n_envs=1, additional_args={})
     assert hyperparams == convert_semdice_params(params)
-    assert hyperparams["batch_size"] == 64 and hyperparams["gamma"] == pytest.approx(0.99) and hyperparams["ent_coef"] == 0.01
+    assert (
+        hyperparams["batch_size"] == 64
+        and hyperparams["gamma"] == pytest.approx(0.99)
+        and hyperparams["ent_coef"] == 0.01
+    )
     model = SEMDICE("MlpPolicy", "Pendulum-v1", **hyperparams)
     assert model.policy.state_net_arch == [64, 64] and model.knn_k == 12 and model.knn_standardize
     without_the_knob = {key: value for key, value in params.items() if key != "knn_standardize"}
@@ -232,8 +323,14 @@ def test_sampler_builds_a_semdice_model():
 
 def test_default_hyperparameter_files():
     assert hyperparams_folder().resolve() == (ROOT / "hyperparams").resolve()
-    assert Path(default_conf_file("semdice", "urlb/quadruped-pretrain-v0")).resolve() == (ROOT / "hyperparams" / "semdice.yml").resolve()
-    assert Path(default_conf_file("td3", "urlb/jaco-reach_bottom_left-v0")).resolve() == (ROOT / "hyperparams" / "td3.yml").resolve()
+    assert (
+        Path(default_conf_file("semdice", "urlb/quadruped-pretrain-v0")).resolve()
+        == (ROOT / "hyperparams" / "semdice.yml").resolve()
+    )
+    assert (
+        Path(default_conf_file("td3", "urlb/jaco-reach_bottom_left-v0")).resolve()
+        == (ROOT / "hyperparams" / "td3.yml").resolve()
+    )
     # Elsewhere rl_zoo3's own files apply.
     assert default_conf_file("sac", "HalfCheetah-v4") is None
     assert default_conf_file("ppo", "CartPole-v1") is None
@@ -255,7 +352,12 @@ def test_pretraining_hyperparameters():
         entry = entries[f"urlb/{domain}-pretrain-v0"]
         assert gym.spec(f"urlb/{domain}-pretrain-v0")
         assert (entry["learning_rate"], entry["batch_size"]) == (1e-4, 1024)
-        assert (entry["train_freq"], entry["gradient_steps"], entry["learning_starts"], entry["n_timesteps"]) == (2, 1, 5000, 2e6)
+        assert (entry["train_freq"], entry["gradient_steps"], entry["learning_starts"], entry["n_timesteps"]) == (
+            2,
+            1,
+            5000,
+            2e6,
+        )
         assert entry["policy_kwargs"] == "dict(net_arch=[256, 256], state_net_arch=[256, 256])"
         # One configuration for every domain: the estimator and actor settings are the class defaults, not the yml's.
         assert not {"alpha", "ent_coef", "knn_standardize", "knn_k", "f_divergence"} & set(entry)

@@ -175,10 +175,14 @@ class _EpisodeStartTracker:
         oldest_held_step = self._steps_added + 1 - self.buffer_size
         by_env = _map_observations(lambda new, shape: np.asarray(new).reshape(self.n_envs, *shape), obs, self.obs_shape)
         for env in np.flatnonzero(self._starts_episode):
-            self._episode_tables[env].append(self._steps_added, _map_observations(itemgetter(env), by_env), oldest_held_step)
+            self._episode_tables[env].append(
+                self._steps_added, _map_observations(itemgetter(env), by_env), oldest_held_step
+            )
         self._starts_episode = np.asarray(done, dtype=bool).reshape(self.n_envs).copy()
 
-    def add(self, obs: Any, next_obs: Any, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: Any) -> None:
+    def add(
+        self, obs: Any, next_obs: Any, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: Any
+    ) -> None:
         if self.store_initial_observations:
             self._record_episode_starts(obs, done)
             self._steps_added += 1
@@ -191,7 +195,9 @@ class _EpisodeStartTracker:
         :return: The first observation of each transition's episode (array, or dict of arrays), unnormalised.
         """
         if not self.store_initial_observations:
-            raise ValueError("This buffer was built with store_initial_observations=False: it holds no initial observations.")
+            raise ValueError(
+                "This buffer was built with store_initial_observations=False: it holds no initial observations."
+            )
         # Position ``pos - 1`` holds the newest transition, step ``_steps_added - 1``.
         steps = self._steps_added - 1 - (self.pos - 1 - np.asarray(batch_inds)) % self.buffer_size
         env_inds = np.asarray(env_inds)

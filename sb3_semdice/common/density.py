@@ -122,7 +122,9 @@ def _squared_knn_among_distinct(points: th.Tensor, k: int, chunk_size: int) -> t
     return th.cat(chunks)[inverse]
 
 
-def _squared_knn(points: th.Tensor, reference: th.Tensor | None, k: int, chunk_size: int, exclude_duplicates: bool) -> th.Tensor:
+def _squared_knn(
+    points: th.Tensor, reference: th.Tensor | None, k: int, chunk_size: int, exclude_duplicates: bool
+) -> th.Tensor:
     """
     Squared distances to the ``k`` nearest neighbours by masking the whole distance matrix: with
     ``reference=None`` each point's own entry, or with ``exclude_duplicates`` every copy's, found
@@ -169,7 +171,9 @@ def knn_distances(
     if exclude_duplicates and reference is not None:
         raise ValueError("exclude_duplicates applies to a search among the points themselves (reference=None).")
     if searched.shape[0] < k + int(reference is None):
-        raise ValueError(f"k={k} nearest neighbours need at least {k + int(reference is None)} points, got {searched.shape[0]}.")
+        raise ValueError(
+            f"k={k} nearest neighbours need at least {k + int(reference is None)} points, got {searched.shape[0]}."
+        )
     centre = searched.mean(dim=0)
     points = points - centre
     reference = None if reference is None else reference - centre
@@ -184,7 +188,9 @@ def knn_distances(
     return nearest
 
 
-def knn_log_density(mean_distances: th.Tensor, dim: th.Tensor | float, scale: th.Tensor | float = 1.0, shift: float = 1e-6) -> th.Tensor:
+def knn_log_density(
+    mean_distances: th.Tensor, dim: th.Tensor | float, scale: th.Tensor | float = 1.0, shift: float = 1e-6
+) -> th.Tensor:
     """
     Particle log-density, up to an additive constant: ``-dim * log(shift + r / scale)``.
 
@@ -221,7 +227,9 @@ def kozachenko_leonenko_log_density(kth_distances: th.Tensor, dim: int, k: int, 
     :param n: Sample size the neighbours were found in.
     :return: The log-densities, shape [N].
     """
-    return _kozachenko_leonenko_constant(dim, k, n) - dim * th.log(kth_distances.clamp(min=th.finfo(kth_distances.dtype).tiny))
+    return _kozachenko_leonenko_constant(dim, k, n) - dim * th.log(
+        kth_distances.clamp(min=th.finfo(kth_distances.dtype).tiny)
+    )
 
 
 @functools.cache

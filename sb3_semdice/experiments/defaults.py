@@ -12,7 +12,9 @@ from sb3_semdice.semdice.semdice import SEMDICE
 def class_defaults(cls: type) -> dict[str, Any]:
     """:return: the keyword defaults of ``cls``'s constructor, JSON-able (a class by its name)"""
     return {
-        name: parameter.default if isinstance(parameter.default, (str, int, float, bool, type(None))) else repr(parameter.default)
+        name: parameter.default
+        if isinstance(parameter.default, (str, int, float, bool, type(None)))
+        else repr(parameter.default)
         for name, parameter in inspect.signature(cls.__init__).parameters.items()
         if parameter.default is not inspect.Parameter.empty
     }

@@ -154,12 +154,16 @@ class EnsembleCritic(BaseModel):
         n_critics: int = 2,
         share_features_extractor: bool = True,
     ):
-        super().__init__(observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images)
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
         self.net_arch = list(net_arch)
         self.n_critics = n_critics
         self.share_features_extractor = share_features_extractor
         sizes = [features_dim + get_action_dim(self.action_space), *self.net_arch, 1]
-        self.layers = nn.ModuleList(EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:]))
+        self.layers = nn.ModuleList(
+            EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:])
+        )
         self.activation = activation_fn()
         _relus_in_place(self.activation)
 
@@ -244,7 +248,9 @@ def _sb3_critic_optimizer_state(
     new_state = {position: state[ids[position]] for position in range(n_leading) if ids[position] in state}
     for position in range(n_layers):
         for kind in (0, 1):  # weight, bias
-            members = [state.get(ids[n_leading + 2 * (index * n_layers + position) + kind]) for index in range(n_critics)]
+            members = [
+                state.get(ids[n_leading + 2 * (index * n_layers + position) + kind]) for index in range(n_critics)
+            ]
             if all(member is not None for member in members):
                 new_state[n_leading + 2 * position + kind] = {
                     name: _stack_per_parameter([member[name] for member in members], is_weight=kind == 0)
@@ -320,7 +326,9 @@ class SEMDICEPolicy(SACPolicy):
         if actor_std is not None and not actor_std > 0:
             raise ValueError(f"actor_std must be > 0 (or None to learn the std), got {actor_std}.")
         if actor_std is not None and use_sde:
-            raise ValueError("actor_std fixes SAC's log-std layer, which gSDE does not have: drop actor_std or use_sde.")
+            raise ValueError(
+                "actor_std fixes SAC's log-std layer, which gSDE does not have: drop actor_std or use_sde."
+            )
         self.actor_std = actor_std
         super().__init__(
             observation_space,
@@ -358,7 +366,11 @@ class SEMDICEPolicy(SACPolicy):
         # computes it once per batch for the critic, nu and mu (the actor, SB3's, extracts its own).
         self.shares_flat_features = all(
             type(extractor) is type(self.observation_flattener) and not list(extractor.parameters())
-            for extractor in (self.critic.features_extractor, self.nu_net.features_extractor, self.mu_net.features_extractor)
+            for extractor in (
+                self.critic.features_extractor,
+                self.nu_net.features_extractor,
+                self.mu_net.features_extractor,
+            )
         )
         self.distance_rms = RunningRMS()
         self.observation_std = RunningStd(self.observation_flattener.features_dim)
@@ -382,7 +394,9 @@ class SEMDICEPolicy(SACPolicy):
         )
         if self.share_features_extractor:
             self.critic = self.make_critic(features_extractor=self.actor.features_extractor)
-            critic_parameters = [param for name, param in self.critic.named_parameters() if "features_extractor" not in name]
+            critic_parameters = [
+                param for name, param in self.critic.named_parameters() if "features_extractor" not in name
+            ]
         else:
             self.critic = self.make_critic(features_extractor=None)
             critic_parameters = list(self.critic.parameters())
@@ -453,7 +467,9 @@ class SEMDICEPolicy(SACPolicy):
 def _check_network_arguments(state_net_arch: Any, n_critics: Any) -> None:
     """Refuse what would otherwise fail deep inside torch, or build no network at all."""
     if state_net_arch is not None and not (
-        isinstance(state_net_arch, (list, tuple)) and len(state_net_arch) > 0 and all(is_int(width) and width > 0 for width in state_net_arch)
+        isinstance(state_net_arch, (list, tuple))
+        and len(state_net_arch) > 0
+        and all(is_int(width) and width > 0 for width in state_net_arch)
     ):
         raise TypeError(
             f"state_net_arch must be a non-empty list of positive ints (the hidden layer sizes of nu and mu), got {state_net_arch!r}."
@@ -491,7 +507,9 @@ class MultiInputPolicy(SEMDICEPolicy):
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenDictExtractor,
         **kwargs: Any,
     ):
-        super().__init__(observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs)
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )
 
 
 MlpPolicy = SEMDICEPolicy

@@ -89,7 +89,9 @@ def _parse_auto(value: float | str, name: str) -> tuple[bool, float]:
                 initial = -1.0
             if math.isfinite(initial) and initial > 0:
                 return True, initial
-        raise ValueError(f"{name}={value!r} is not understood: pass a positive float, 'auto' or 'auto_<initial value>'.")
+        raise ValueError(
+            f"{name}={value!r} is not understood: pass a positive float, 'auto' or 'auto_<initial value>'."
+        )
     if not is_real(value):
         raise TypeError(f"{name} must be a positive float, 'auto' or 'auto_<initial value>', got {value!r}.")
     _check_positive(value, name, fix="pass a positive float, or 'auto' to learn it")
@@ -162,10 +164,14 @@ def _check_model_file(path: str | os.PathLike) -> str:
                 )
             data = json.loads(archive.read("data"))
     except (zipfile.BadZipFile, zlib.error, EOFError, json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(f"{name} cannot be read as a model zip ({error}): it is truncated or corrupted. Save the model again.") from error
+        raise ValueError(
+            f"{name} cannot be read as a model zip ({error}): it is truncated or corrupted. Save the model again."
+        ) from error
     algorithm = _saved_by(data)
     if not algorithm.startswith("SEMDICE"):
-        raise ValueError(f"{name} holds a model saved by {algorithm}, not SEMDICE: load it with that algorithm's load().")
+        raise ValueError(
+            f"{name} holds a model saved by {algorithm}, not SEMDICE: load it with that algorithm's load()."
+        )
     return name
 
 
@@ -190,7 +196,11 @@ def _with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, An
         if start is not None:
             source.seek(start)
     stacked = state.get("critic.layers.0.weight")
-    n_critics = stacked.shape[0] if stacked is not None else len({key.split(".")[1] for key in state if key.startswith("critic.qf")})
+    n_critics = (
+        stacked.shape[0]
+        if stacked is not None
+        else len({key.split(".")[1] for key in state if key.startswith("critic.qf")})
+    )
     if "n_critics" in policy_kwargs or n_critics == 0:
         return custom_objects
     return {**(custom_objects or {}), "policy_kwargs": {**policy_kwargs, "n_critics": n_critics}}
@@ -245,7 +255,9 @@ def _distribution_validation(enabled: bool) -> Iterator[None]:
 
 def _batch_sums(replay_data: Any, with_initial_observations: bool) -> dict[str, th.Tensor]:
     """Each array of a batch summed: NaN or inf exactly when an entry is (finite sums of sane data do not overflow)."""
-    names = ["observations", "next_observations", "actions"] + (["initial_observations"] if with_initial_observations else [])
+    names = ["observations", "next_observations", "actions"] + (
+        ["initial_observations"] if with_initial_observations else []
+    )
     sums = {}
     for name in names:
         array = getattr(replay_data, name)
@@ -404,7 +416,9 @@ class SEMDICE(OffPolicyAlgorithm):
             if knn_dim == "intrinsic" and knn_k < 2:
                 raise ValueError('knn_dim="intrinsic" estimates the dimension from >= 2 neighbours: set knn_k >= 2.')
         elif not (is_int(knn_dim) and knn_dim > 0):
-            raise ValueError(f"knn_dim must be {' or '.join(map(repr, KNN_DIM_MODES))} or a positive int, got {knn_dim!r}.")
+            raise ValueError(
+                f"knn_dim must be {' or '.join(map(repr, KNN_DIM_MODES))} or a positive int, got {knn_dim!r}."
+            )
         _check_int(batch_size, "batch_size", minimum=1)
         _check_int(buffer_size, "buffer_size", minimum=1)
         _check_int(learning_starts, "learning_starts", minimum=0)
@@ -502,7 +516,10 @@ class SEMDICE(OffPolicyAlgorithm):
             )
         if issubclass(self.replay_buffer_class, _EpisodeStartTracker):
             # Only "p0" reads the episodes' first observations; "data" mode then holds exactly SB3's arrays.
-            self.replay_buffer_kwargs = {"store_initial_observations": self.initial_state == "p0", **self.replay_buffer_kwargs}
+            self.replay_buffer_kwargs = {
+                "store_initial_observations": self.initial_state == "p0",
+                **self.replay_buffer_kwargs,
+            }
             if self.initial_state == "p0" and not self.replay_buffer_kwargs["store_initial_observations"]:
                 raise ValueError(
                     'initial_state="p0" reads the episodes\' first observations: do not pass store_initial_observations=False.'
@@ -557,7 +574,12 @@ class SEMDICE(OffPolicyAlgorithm):
 
     def _check_parameters_finite(self) -> None:
         """Refuse to learn from weights that are already NaN or infinite, naming the network."""
-        for name, module in (("actor", self.actor), ("Q networks", self.critic), ("nu", self.nu_net), ("mu", self.mu_net)):
+        for name, module in (
+            ("actor", self.actor),
+            ("Q networks", self.critic),
+            ("nu", self.nu_net),
+            ("mu", self.mu_net),
+        ):
             for parameter_name, parameter in module.named_parameters():
                 if not bool(th.isfinite(parameter).all()):
                     raise FloatingPointError(
@@ -602,7 +624,11 @@ class SEMDICE(OffPolicyAlgorithm):
 
     def _named_optimizers(self) -> dict[str, th.optim.Optimizer]:
         """Every optimizer, by what it trains."""
-        optimizers = {"actor": self.actor.optimizer, "Q networks": self.critic.optimizer, "nu and mu": self.policy.dual_optimizer}
+        optimizers = {
+            "actor": self.actor.optimizer,
+            "Q networks": self.critic.optimizer,
+            "nu and mu": self.policy.dual_optimizer,
+        }
         if self.ent_coef_optimizer is not None:
             optimizers["entropy coefficient"] = self.ent_coef_optimizer
         if self.alpha_optimizer is not None:
@@ -644,7 +670,12 @@ class SEMDICE(OffPolicyAlgorithm):
         q_loss = self._q_loss(replay_data, dual, critic_features)
         actor = self._actor_loss(obs, dual["nu"], alpha, ent_coef, critic_features)
         temperature_losses = self._temperature_losses(actor["log_prob"], dual["f_divergence"])
-        losses = {"dual_loss": dual["dual_loss"], "q_loss": q_loss, "actor_loss": actor["actor_loss"], **temperature_losses}
+        losses = {
+            "dual_loss": dual["dual_loss"],
+            "q_loss": q_loss,
+            "actor_loss": actor["actor_loss"],
+            **temperature_losses,
+        }
         parts = {name: dual[name] for name in ("initial_state_term", "divergence_term", "log_partition_term")}
         self._backward_and_check(losses, {**_batch_sums(replay_data, self.initial_state == "p0"), **parts})
         for optimizer in self._named_optimizers().values():
@@ -708,7 +739,9 @@ class SEMDICE(OffPolicyAlgorithm):
             )
         return terms
 
-    def _state_values(self, state_function: th.nn.Module, observations: list[PyTorchObs], flat_obs: th.Tensor) -> th.Tensor:
+    def _state_values(
+        self, state_function: th.nn.Module, observations: list[PyTorchObs], flat_obs: th.Tensor
+    ) -> th.Tensor:
         """
         A state function at the observations concatenated, shape [sum of their batch sizes], from the
         batch's flat observations ``flat_obs`` (those of ``observations[0]``) when its extractor flattens.
@@ -890,7 +923,15 @@ class SEMDICE(OffPolicyAlgorithm):
             ) from None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "nu_net", "mu_net", "divergence", "fixed_density_dim"]
+        return [
+            *super()._excluded_save_params(),
+            "actor",
+            "critic",
+            "nu_net",
+            "mu_net",
+            "divergence",
+            "fixed_density_dim",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dual_optimizer"]

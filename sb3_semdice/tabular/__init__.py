@@ -27,11 +27,11 @@ from sb3_semdice.tabular.mdp import (
 from sb3_semdice.tabular.semdice import dual_value, semdice
 
 __all__ = [
-    "dual_value",
     "FDivergence",
     "PolicyMixture",
     "TabularMDP",
     "count_based",
+    "dual_value",
     "empirical_occupancy",
     "entropy",
     "f_divergence",

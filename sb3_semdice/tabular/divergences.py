@@ -9,8 +9,8 @@ maximiser w*(y) = max(0, (f')^{-1}(y)) (Danskin), which is what the dual's gradi
 extraction need; the second is needed by the Newton solver.
 """
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

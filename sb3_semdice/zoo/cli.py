@@ -20,7 +20,7 @@ import yaml
 from rl_zoo3.utils import ALGOS
 
 import sb3_semdice
-import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
+import sb3_semdice.envs
 from sb3_semdice.finetune import WarmStart, add_warm_start_arguments, warm_start_from_args
 from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager

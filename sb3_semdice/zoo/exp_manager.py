@@ -78,7 +78,9 @@ class SEMDICEExperimentManager(ExperimentManager):
         if self.algo not in FINETUNE_ALGOS:
             problems.append(f"--pretrained initialises one of {', '.join(FINETUNE_ALGOS)}, not --algo {self.algo}.")
         if self.optimize_hyperparameters:
-            problems.append("--pretrained does not apply to -optimize: tune from scratch, or fine-tune with fixed settings.")
+            problems.append(
+                "--pretrained does not apply to -optimize: tune from scratch, or fine-tune with fixed settings."
+            )
         if self.continue_training:
             problems.append("--pretrained and -i/--trained-agent both give the initial weights: pass one of them.")
         if not (os.path.isfile(pretrained) or os.path.isfile(f"{pretrained}.zip")):
