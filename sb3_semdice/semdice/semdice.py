@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import io
-import json
 import math
 import os
 import pickle
 import warnings
-import zipfile
-import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
@@ -22,7 +19,6 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import json_to_data
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor
 from torch.nn import functional as F
@@ -40,6 +36,7 @@ from sb3_semdice.common.divergences import get_f_divergence
 from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.semdice.dual import LogDensity, dual_terms
 from sb3_semdice.semdice.policies import EnsembleCritic, MlpPolicy, MultiInputPolicy, SEMDICEPolicy, StateFunction
+from sb3_semdice.semdice.serialization import check_model_file, with_saved_head_count
 
 SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 
@@ -126,84 +123,6 @@ def _unsupported_action_space(action_space: spaces.Space) -> ValueError:
         f"SEMDICE needs a continuous (Box) action space, got {action_space}: its actor is a squashed "
         "Gaussian. For finite state and action spaces, solve the problem exactly with sb3_semdice.tabular.semdice."
     )
-
-
-def _saved_by(data: Any) -> str:
-    """The algorithm an SB3 zip was saved by, read from its ``data``'s policy module (``stable_baselines3.sac.policies``: SAC)."""
-    policy_class = data.get("policy_class") if isinstance(data, dict) else None
-    module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
-    if module == "stable_baselines3.common.policies":
-        return "PPO" if "clip_range" in data else "A2C"
-    parts = module.split(".")
-    if len(parts) >= 2 and parts[-1] == "policies":
-        return "TD3 or DDPG" if parts[-2] == "td3" else parts[-2].upper()
-    return f"an algorithm whose policy is defined in {module!r}" if module else "an unknown algorithm"
-
-
-def _check_model_file(path: str | os.PathLike) -> str:
-    """
-    Refuse, naming the file, a model zip that SB3 would fail to read with an error about something
-    else: a missing, truncated or corrupted file, one without ``data`` or ``policy.pth``, or one
-    saved by another algorithm.
-
-    :param path: The path as given to ``load`` (SB3 adds ``.zip`` when it is missing).
-    :return: The path of the file.
-    """
-    name = os.fspath(path)
-    if not os.path.isfile(name) and os.path.isfile(f"{name}.zip"):
-        name = f"{name}.zip"
-    if not os.path.isfile(name):
-        raise FileNotFoundError(f"No SEMDICE model at {name!r} (nor at {name + '.zip'!r}).")
-    try:
-        with zipfile.ZipFile(name) as archive:
-            missing = [member for member in ("data", "policy.pth") if member not in archive.namelist()]
-            if missing:
-                raise ValueError(
-                    f"{name} is not a whole SB3 model zip: it has no {' and no '.join(missing)}. It is truncated, "
-                    "or SEMDICE.save did not write it."
-                )
-            data = json.loads(archive.read("data"))
-    except (zipfile.BadZipFile, zlib.error, EOFError, json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(
-            f"{name} cannot be read as a model zip ({error}): it is truncated or corrupted. Save the model again."
-        ) from error
-    algorithm = _saved_by(data)
-    if not algorithm.startswith("SEMDICE"):
-        raise ValueError(
-            f"{name} holds a model saved by {algorithm}, not SEMDICE: load it with that algorithm's load()."
-        )
-    return name
-
-
-def _with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any] | None) -> dict[str, Any] | None:
-    """
-    ``custom_objects`` plus the saved ``policy_kwargs`` with the number of Q heads that the saved weights hold, when
-    those ``policy_kwargs`` do not name it: a model saved while two heads were the default (before one head was
-    chosen) then loads with its two heads instead of failing on the weights' shapes.
-
-    :param source: The model zip, a path or a seekable file object (left where it was).
-    """
-    if custom_objects is not None and "policy_kwargs" in custom_objects:
-        return custom_objects
-    start = source.tell() if isinstance(source, io.IOBase) else None
-    try:
-        with zipfile.ZipFile(source) as archive:
-            policy_kwargs = json_to_data(archive.read("data").decode()).get("policy_kwargs") or {}
-            state = th.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
-    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, pickle.UnpicklingError, EOFError):
-        return custom_objects  # SB3's load reports what is wrong with the file
-    finally:
-        if start is not None:
-            source.seek(start)
-    stacked = state.get("critic.layers.0.weight")
-    n_critics = (
-        stacked.shape[0]
-        if stacked is not None
-        else len({key.split(".")[1] for key in state if key.startswith("critic.qf")})
-    )
-    if "n_critics" in policy_kwargs or n_critics == 0:
-        return custom_objects
-    return {**(custom_objects or {}), "policy_kwargs": {**policy_kwargs, "n_critics": n_critics}}
 
 
 def _gradient_penalty(state_function: StateFunction, features: th.Tensor, threshold: float) -> th.Tensor:
@@ -912,9 +831,9 @@ class SEMDICE(OffPolicyAlgorithm):
         whose ``policy_kwargs`` do not name ``n_critics`` loads with the number of Q heads its weights hold.
         Arguments as in :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
         """
-        name = repr(path) if isinstance(path, io.IOBase) else _check_model_file(path)
+        name = repr(path) if isinstance(path, io.IOBase) else check_model_file(path)
         if "policy_kwargs" not in kwargs:
-            custom_objects = _with_saved_head_count(path if isinstance(path, io.IOBase) else name, custom_objects)
+            custom_objects = with_saved_head_count(path if isinstance(path, io.IOBase) else name, custom_objects)
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (pickle.UnpicklingError, EOFError) as error:
