@@ -67,7 +67,7 @@ from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT
 from sb3_semdice.envs import urlb_env_id
 from sb3_semdice.evaluation import state_entropy
-from sb3_semdice.experiments.defaults import semdice_defaults
+from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
 from sb3_semdice.experiments.grid import (
     GridRun,
     check_backend,
@@ -82,8 +82,6 @@ from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 DOMAINS = ("walker", "quadruped", "jaco")
 METHODS = ("semdice", "apt", "random")
 ROOT = Path(__file__).resolve().parents[1]
-# Evaluation rollouts use a seed apart from the training seed.
-EVAL_SEED_OFFSET = 10_000
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

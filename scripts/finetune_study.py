@@ -64,7 +64,7 @@ from sb3_semdice.common.aggregate import (
     iqm_with_interval,
 )
 from sb3_semdice.envs import DOMAINS, TASKS, urlb_env_id
-from sb3_semdice.experiments.defaults import semdice_defaults
+from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
 from sb3_semdice.experiments.grid import (
     GridRun,
     check_backend,
@@ -95,8 +95,6 @@ WARM = "warm"
 ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
 # Episodes per evaluation: quadruped's returns follow the start states with 3, so it gets more.
 EVAL_EPISODES = {"walker": 5, "quadruped": 10}
-# Evaluation episodes start from other initial states than the training ones.
-EVAL_SEED_OFFSET = 10_000
 # The settings a run's result depends on; the others only choose which runs to do, or where to write.
 RUN_SETTINGS = (
     "pretrain_steps",

@@ -8,6 +8,9 @@ from typing import Any
 from sb3_semdice.semdice.policies import SEMDICEPolicy
 from sb3_semdice.semdice.semdice import SEMDICE
 
+# Evaluation rollouts use a seed apart from the training seed, so that no evaluation replays a training episode.
+EVAL_SEED_OFFSET = 10_000
+
 
 def class_defaults(cls: type) -> dict[str, Any]:
     """:return: the keyword defaults of ``cls``'s constructor, JSON-able (a class by its name)"""
