@@ -146,7 +146,7 @@ def _check_sizes(n_states: Any, k: Any) -> None:
 
 
 def _check_distinct(states: np.ndarray, k: int) -> None:
-    """Refuse states with more than ``k`` copies of one state, whose k-th neighbour distance 0 makes the estimate -inf."""
+    """Refuse states with more than ``k`` copies of one state: a k-th neighbour distance of 0 gives an entropy of -inf."""
     _, counts = np.unique(states, axis=0, return_counts=True)
     if counts.max() > k:
         raise ValueError(
@@ -238,7 +238,7 @@ def _rollout(model: Any, env: gym.Env, n_states: int, seed: int | None, determin
     obs, _ = env.reset(seed=seed)
     recurrent_state, episode_start = None, np.ones((1,), dtype=bool)
     while True:
-        states.append(spaces.flatten(env.observation_space, obs).astype(np.float64))
+        states.append(np.asarray(spaces.flatten(env.observation_space, obs), dtype=np.float64))
         action, recurrent_state = model.predict(
             obs, state=recurrent_state, episode_start=episode_start, deterministic=deterministic
         )

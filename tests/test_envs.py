@@ -128,12 +128,13 @@ def test_episode_length_matches_dm_control(domain, task):
     env = make_urlb_env(domain, task, seed=0)
     env.reset(seed=0)
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
-    for step in range(1, EPISODE_STEPS[domain] + 1):
+    steps = 0
+    truncated = False
+    while not truncated and steps < EPISODE_STEPS[domain] + 1:
         _, _, terminated, truncated, info = env.step(zero)
+        steps += 1
         assert not terminated
-        if truncated:
-            break
-    assert step == EPISODE_STEPS[domain]
+    assert truncated and steps == EPISODE_STEPS[domain]
     # The dm-control environment ends its episode on the same step (Shimmy reports a LAST time step).
     assert info["timestep.step_type"].last()
     env.close()
@@ -301,15 +302,15 @@ def test_jaco_reach_rewards_tcp_on_target():
         distance = np.linalg.norm(physics.bind(task.hand.tool_center_point).xpos - task.target_position)
         return task.get_reward(physics), distance
 
-    on_target, on_distance = reward_with_tcp_at(task.target_position + (0.0, 0.0, 0.02))
-    near, near_distance = reward_with_tcp_at(task.target_position + (0.0, 0.0, 0.075))
+    on_target, on_distance = reward_with_tcp_at(task.target_position + np.array([0.0, 0.0, 0.02]))
+    near, near_distance = reward_with_tcp_at(task.target_position + np.array([0.0, 0.0, 0.075]))
     far, far_distance = reward_with_tcp_at(TARGETS["reach_bottom_right"])
     assert on_distance < 0.05 and on_target == pytest.approx(1.0)
     assert 0.06 < near_distance < 0.09 and 0.05 < near < 0.95
     assert far_distance > 0.2 and far < 1e-6
 
     # The same state, stepped with zero joint velocities, still pays through the gymnasium interface.
-    reward_with_tcp_at(task.target_position + (0.0, 0.0, 0.02))
+    reward_with_tcp_at(task.target_position + np.array([0.0, 0.0, 0.02]))
     assert env.step(np.zeros(env.action_space.shape, dtype=np.float32))[1] > 0.9
 
 

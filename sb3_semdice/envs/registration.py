@@ -118,13 +118,13 @@ def register_urlb_envs() -> None:
         for task in TASKS[domain]:
             gym.register(
                 urlb_env_id(domain, task),
-                entry_point=make_env,
+                entry_point=make_env,  # type: ignore[arg-type]  # gymnasium types it as a keywords-only creator
                 max_episode_steps=EPISODE_STEPS[domain],
                 kwargs={"domain": domain, "task": task},
             )
         gym.register(
             urlb_env_id(domain, PRETRAIN),
-            entry_point=make_env,
+            entry_point=make_env,  # type: ignore[arg-type]
             max_episode_steps=EPISODE_STEPS[domain],
             kwargs={"domain": domain, "task": PRETRAIN_TASKS[domain], "reward_free": True},
         )

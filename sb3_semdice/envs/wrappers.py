@@ -36,6 +36,8 @@ class URLBWrapper(gym.Wrapper):
         self._flatten = flatten
         if flatten:
             flat = spaces.flatten_space(env.observation_space)
+            if not isinstance(flat, spaces.Box):
+                raise TypeError(f"Observations of {env.observation_space} do not flatten to a Box; pass flatten=False.")
             self.observation_space = spaces.Box(
                 flat.low.astype(np.float32), flat.high.astype(np.float32), dtype=np.float32
             )
@@ -48,7 +50,7 @@ class URLBWrapper(gym.Wrapper):
         if not self._flatten:
             return observation
         # spaces.flatten reshapes scalar (shape ()) entries such as walker's height to length 1.
-        return spaces.flatten(self.env.observation_space, observation).astype(np.float32)
+        return np.asarray(spaces.flatten(self.env.observation_space, observation), dtype=np.float32)
 
     def action(self, action: np.ndarray) -> np.ndarray:
         """

@@ -23,7 +23,9 @@ def _solve(problem: cp.Problem) -> None:
         raise RuntimeError(f"Clarabel did not solve the program (status: {problem.status})")
 
 
-def _to_table(mdp: TabularMDP, pair_s: np.ndarray, pair_a: np.ndarray, values: np.ndarray) -> np.ndarray:
+def _to_table(mdp: TabularMDP, pair_s: np.ndarray, pair_a: np.ndarray, values: np.ndarray | None) -> np.ndarray:
+    if values is None:
+        raise RuntimeError("The conic solver returned no solution for the occupancy.")
     table = np.zeros((mdp.num_states, mdp.num_actions))
     table[pair_s, pair_a] = np.maximum(values, 0.0)  # interior-point round-off can be slightly negative
     return table
