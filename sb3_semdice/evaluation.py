@@ -146,7 +146,7 @@ def _check_sizes(n_states: Any, k: Any) -> None:
 
 
 def _check_distinct(states: np.ndarray, k: int) -> None:
-    """Refuse states with more than ``k`` copies of one state: a k-th neighbour distance of 0 gives an entropy of -inf."""
+    """Refuse more than ``k`` copies of one state: a k-th neighbour distance of 0 gives an entropy of -inf."""
     _, counts = np.unique(states, axis=0, return_counts=True)
     if counts.max() > k:
         raise ValueError(
