@@ -1,16 +1,12 @@
-"""SEMDICE -> SAC/TD3 hand-off: exact copies, clear refusals, training afterwards and the CLI."""
+"""SEMDICE -> SAC/TD3 hand-off and warm start: exact copies, clear refusals, training afterwards."""
 
-import os
-import subprocess
-import sys
-from dataclasses import asdict
+import re
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-import yaml
 from gymnasium.wrappers import RescaleAction
 from stable_baselines3 import DDPG, PPO, SAC, TD3
 from stable_baselines3.common.noise import NormalActionNoise
@@ -28,15 +24,7 @@ from sb3_semdice.finetune import (
     main,
     make_finetune_model,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
-SMALL_ARCH = [32, 32]
-FAST = {"learning_starts": 50, "batch_size": 32}
-
-
-def small(**extra) -> dict:
-    """Fresh policy kwargs each time: SB3 writes into the dict it is given (``use_sde`` for SAC)."""
-    return {"net_arch": SMALL_ARCH, **extra}
+from tests.finetune_helpers import FAST, SMALL_ARCH, pretrained_semdice, small
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -50,9 +38,7 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def semdice() -> SEMDICE:
-    # Trained a little, so that its networks are no longer at their initialisation.
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(state_net_arch=[32]), seed=0, **FAST)
-    return model.learn(200)
+    return pretrained_semdice()
 
 
 @pytest.fixture(scope="module")
@@ -213,7 +199,7 @@ def test_training_continues_after_hand_off(semdice, semdice_zip, algo):
 
     assert model.num_timesteps == 200
     # The optimizers moved the copied weights: they hold the live parameters.
-    assert all(not th.equal(before, after) for before, after in zip(copied, model.actor.parameters()))
+    assert all(not th.equal(before, after) for before, after in zip(copied, model.actor.parameters(), strict=True))
 
 
 def test_hand_off_into_a_trained_model_resets_its_actor_optimizer(semdice):
@@ -232,13 +218,21 @@ def test_policy_kwargs_that_break_the_copy_are_refused(semdice):
         make_finetune_model("sac", "Pendulum-v1", semdice, policy_kwargs={"net_arch": [64]})
 
 
+FIX = "Fine-tune from the zip that SEMDICE.save() wrote, e.g. the model saved at the end of pre-training."
+
+
 def test_missing_or_foreign_zip(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"No pre-trained SEMDICE model at \S*missing or \S*missing\.zip: pass"):
-        load_semdice(tmp_path / "missing")
+    missing = tmp_path / "missing"
+    with pytest.raises(FileNotFoundError, match=r"No SEMDICE model at .*missing") as raised:
+        load_semdice(missing)
+    # The file, with and without ".zip", and what to pass instead.
+    assert str(missing) in str(raised.value) and f"{missing}.zip" in str(raised.value)
+    assert str(raised.value).endswith(FIX)
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=small()).save(tmp_path / "sac.zip")
-    with pytest.raises(ValueError, match="holds a model saved by SAC, not SEMDICE"):
+    with pytest.raises(ValueError, match=r"sac\.zip holds a model saved by SAC, not SEMDICE") as raised:
         load_semdice(tmp_path / "sac.zip")
-    with pytest.raises(SystemExit, match="error: No pre-trained SEMDICE model"):
+    assert str(raised.value).endswith(FIX)
+    with pytest.raises(SystemExit, match=rf"error: No SEMDICE model at .*missing\.zip.*{re.escape(FIX)}"):
         main(["--pretrained", str(tmp_path / "missing.zip"), "--env", "Pendulum-v1"])
 
 
@@ -260,33 +254,6 @@ def test_dict_observations(tmp_path):
     model.learn(100)
 
 
-def test_cli_end_to_end(semdice_zip, tmp_path):
-    log_folder = tmp_path / "logs"
-    command = [sys.executable, "-m", "sb3_semdice.finetune", "--pretrained", str(semdice_zip), "--algo", "sac"]
-    command += ["--env", "Pendulum-v1", "-n", "200", "--eval-freq", "100", "--eval-episodes", "1"]
-    command += ["-f", str(log_folder), "--device", "cpu", "--copy-critic"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "disable"}
-    result = subprocess.run(command, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
-
-    assert result.returncode == 0, result.stderr
-    assert "Final evaluation over 1 episodes: return -" in result.stdout
-    evaluations = np.load(log_folder / "evaluations.npz")
-    np.testing.assert_array_equal(evaluations["timesteps"], [100, 200])
-    assert (log_folder / "progress.csv").exists()
-    model = SAC.load(log_folder / "final_model.zip")
-    assert model.num_timesteps == 200 and model.actor.net_arch == SMALL_ARCH
-
-
-def test_cli_td3_explores_with_action_noise(semdice_zip, tmp_path, capsys):
-    argv = ["--pretrained", str(semdice_zip), "--algo", "td3", "--env", "Pendulum-v1", "-n", "200"]
-    main([*argv, "--eval-freq", "200", "--eval-episodes", "1", "--action-noise", "0.3", "-f", str(tmp_path)])
-
-    assert "Final evaluation over 1 episodes" in capsys.readouterr().out
-    model = TD3.load(tmp_path / "final_model.zip")
-    assert model.num_timesteps == 200 and model.actor.net_arch == SMALL_ARCH
-    np.testing.assert_allclose(model.action_noise._sigma, [0.3])
-
-
 def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_path):
     semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.2), seed=0, **FAST).learn(150)
     semdice.save(tmp_path / "fixed_std.zip")
@@ -298,7 +265,7 @@ def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_pat
     assert not th.allclose(model.actor.log_std.bias, th.full_like(model.actor.log_std.bias, np.log(0.2)))
 
 
-# The warm start (issue 12). Critic warm-up, anchor and matching off unless a test is about them.
+# The warm start. Critic warm-up, anchor and matching off unless a test is about them.
 BARE = dict(critic_warmup_steps=0, anchor=None, match_exploration=False)
 
 
@@ -464,63 +431,3 @@ def test_exploration_matches_the_pretrained_actor(semdice):
     with th.no_grad():
         samples = th.stack([semdice.actor(observations) for _ in range(20)])
     np.testing.assert_allclose(td3.action_noise._sigma, samples.std(dim=0).pow(2).mean(dim=0).sqrt().numpy(), rtol=0.15)
-
-
-def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_path, capsys):
-    argv = ["--pretrained", str(semdice_zip), "--algo", "td3", "--env", "Pendulum-v1", "-n", "60", "--eval-freq", "60"]
-    argv += [
-        "--eval-episodes",
-        "1",
-        "-f",
-        str(tmp_path),
-        "-params",
-        "learning_starts:50",
-        "batch_size:32",
-        "--no-warm-start",
-    ]
-    main(argv)
-    out = capsys.readouterr().out
-    assert "settings (td3.yml's 'Pendulum-v1' entry, then --hyperparams; the rest SB3's defaults):" in out
-    # td3.yml's learning rate, gamma and noise; the flags' learning_starts and batch size.
-    assert "learning_rate=0.001" in out and "gamma=0.98" in out and "sigma=[0.1]" in out
-    assert "learning_starts=50, batch_size=32" in out
-    assert "architecture (the pre-trained model's; the file's policy, policy_kwargs ignored): net_arch=[32, 32]" in out
-    assert "warm start: off (plain hand-off)" in out
-
-
-@pytest.mark.parametrize(
-    "flags, message",
-    [
-        (["--anchor-weight", "-1"], "error: WarmStart anchor_weight must be a finite number >= 0, not -1.0."),
-        (["--no-warm-start", "--anchor", "kl"], "error: --no-warm-start turns the warm start off: drop --anchor"),
-        (
-            ["-params", "unknown_setting:1"],
-            "error: SAC.__init__() got an unexpected keyword argument 'unknown_setting'",
-        ),
-        (["-conf", "missing.yml"], "error: No hyperparameter file missing.yml"),
-    ],
-)
-def test_cli_user_errors_are_one_line(semdice_zip, flags, message):
-    command = [sys.executable, "-m", "sb3_semdice.finetune", "--pretrained", str(semdice_zip), "--env", "Pendulum-v1"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "disable"}
-    result = subprocess.run([*command, *flags], capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
-    assert result.returncode == 1
-    assert result.stderr.strip().splitlines() == [result.stderr.strip()] and result.stderr.startswith(message)
-
-
-def test_zoo_train_warm_starts_from_the_pretrained_model(semdice_zip, tmp_path, monkeypatch, capsys):
-    from sb3_semdice.zoo.cli import main as zoo_main
-
-    monkeypatch.chdir(tmp_path)
-    zoo_main([
-        "train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "80", "-f", "logs", "--eval-freq", "-1", "--seed", "0",
-        "--pretrained", str(semdice_zip), "--critic-warmup-steps", "20", "--num-threads", "1",
-        "--hyperparams", "learning_starts:50", "batch_size:32", "policy_kwargs:dict(net_arch=[32,32])",
-    ])  # fmt: skip
-    assert "Warm start: WarmStart(policy_warmup=True, critic_warmup_steps=20," in capsys.readouterr().out
-    run_dir = tmp_path / "logs" / "sac" / "Pendulum-v1_1"
-    model = SAC.load(run_dir / "Pendulum-v1.zip", buffer_size=1)
-    # 30 updates, 20 of them critic-only: the actor moved only in the last 10.
-    assert model._n_updates == 30
-    args = yaml.load((run_dir / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
-    assert args["warm_start"] == {**asdict(WarmStart()), "critic_warmup_steps": 20}

@@ -19,11 +19,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.evaluation import state_entropy
+from sb3_semdice.finetune.hyperparams import hyperparams_folder
 from sb3_semdice.zoo import (
     EntropyTrialEvalCallback,
     convert_semdice_params,
     default_conf_file,
-    hyperparams_folder,
+    main,
     sample_semdice_params,
 )
 
@@ -204,11 +205,11 @@ def test_two_workers_share_one_study(tmp_path):
             "--hyperparams",
             "learning_starts:100",
             cwd=tmp_path,
-        )  # fmt: skip
+        )
         for seed in (1, 2)
     ]
     outputs = [worker.communicate(timeout=240)[0] for worker in workers]
-    for worker, output in zip(workers, outputs):
+    for worker, output in zip(workers, outputs, strict=True):
         assert worker.returncode == 0, output[-3000:]
 
     study = optuna.load_study(
@@ -272,6 +273,25 @@ def test_finetune_refuses_a_different_actor(pendulum_run, tmp_path):
     assert result.returncode != 0
     assert "net_arch differs: SEMDICE's is [32, 32], the SAC model's [64, 64]" in result.stderr
     assert not (tmp_path / "logs" / "sac" / "Pendulum-v1_1" / "Pendulum-v1.zip").exists()
+
+
+@pytest.mark.parametrize("file", ["missing.zip", "sac.zip"])
+def test_finetune_refuses_a_file_that_is_no_semdice_model_before_training(tmp_path, monkeypatch, file):
+    monkeypatch.chdir(tmp_path)
+    SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}).save("sac.zip")
+    argv = ["train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "100", "-f", "logs", "--pretrained", file]
+    with pytest.raises(SystemExit) as raised:
+        main(argv)
+    prefix = f"semdice-zoo train: error: --pretrained {file}: "
+    # The flag and the file, what is wrong with it, and what to pass instead.
+    assert str(raised.value).startswith(prefix)
+    detail = str(raised.value).removeprefix(prefix)
+    problem = "No SEMDICE model at" if file == "missing.zip" else "holds a model saved by SAC, not SEMDICE"
+    assert file in detail and problem in detail
+    assert detail.endswith(
+        "Fine-tune from the zip that SEMDICE.save() wrote, e.g. the model saved at the end of pre-training."
+    )
+    assert not (tmp_path / "logs" / "sac").exists()
 
 
 class _AlwaysPrune(optuna.pruners.BasePruner):

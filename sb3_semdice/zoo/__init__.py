@@ -11,7 +11,7 @@ Importing this package registers SEMDICE in rl_zoo3 (:func:`register`) for use f
 """
 
 from sb3_semdice.zoo.callbacks import EntropyTrialEvalCallback
-from sb3_semdice.zoo.cli import default_conf_file, hyperparams_folder, main
+from sb3_semdice.zoo.cli import default_conf_file, main
 from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
 from sb3_semdice.zoo.hyperparams_opt import convert_semdice_params, sample_semdice_params
 from sb3_semdice.zoo.registration import ALGO, register
@@ -24,7 +24,6 @@ __all__ = [
     "SEMDICEExperimentManager",
     "convert_semdice_params",
     "default_conf_file",
-    "hyperparams_folder",
     "main",
     "register",
     "sample_semdice_params",

@@ -106,7 +106,8 @@ class EntropyTrialEvalCallback(TrialEvalCallback):
     def _save(self, entropy: float) -> None:
         """With ``--optimization-log-path``: keep the entropies and the trial's best model."""
         self.evaluations_timesteps.append(self.num_timesteps)
-        self.evaluations_results.append(entropy)
+        # One entropy per evaluation, where SB3's EvalCallback (and its type) keeps a list of episode rewards.
+        self.evaluations_results.append(entropy)  # type: ignore[arg-type]
         if self.log_path is not None:
             np.savez(self.log_path, timesteps=self.evaluations_timesteps, state_entropy=self.evaluations_results)
         if entropy > self.best_mean_reward:

@@ -9,19 +9,18 @@ import runpy
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import mujoco
 import rl_zoo3.enjoy
 import rl_zoo3.train
-import yaml
 from rl_zoo3.utils import ALGOS
 
-import sb3_semdice
-import sb3_semdice.envs
-from sb3_semdice.finetune import WarmStart, add_warm_start_arguments, warm_start_from_args
+import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
+from sb3_semdice.finetune.cli import add_warm_start_arguments, warm_start_from_args
+from sb3_semdice.finetune.hyperparams import shipped_conf_file, shipped_file
+from sb3_semdice.finetune.warm_start import WarmStart
 from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
 from sb3_semdice.zoo.registration import ALGO, register
@@ -53,38 +52,32 @@ TRAIN_FLAGS_HELP = """sb3-semdice's flags (then rl_zoo3's):
 """
 
 
-def hyperparams_folder() -> Path:
-    """:return: sb3-semdice's hyperparameter folder (the repository's ``hyperparams``, shipped in the package)."""
-    return Path(sb3_semdice.__file__).resolve().parent / "hyperparams"
-
-
 def default_conf_file(algo: str, env_id: str) -> str | None:
     """
     The ``-conf`` file for a run that passed none.
 
     :param algo: ``--algo``
     :param env_id: ``--env``
-    :return: sb3-semdice's ``<algo>.yml`` if it has settings for ``env_id`` (always for SEMDICE), else
-        ``None`` (rl_zoo3's own file)
+    :return: sb3-semdice's ``<algo>.yml`` if it has settings for ``env_id`` (always for SEMDICE, which rl_zoo3
+        has no file for), else ``None`` (rl_zoo3's own file)
     :raises SystemExit: for SEMDICE when the file is missing
     """
-    path = hyperparams_folder() / f"{algo}.yml"
     if algo == ALGO:
+        path = shipped_file(ALGO)
         if not path.is_file():
             raise SystemExit(
                 f"error: sb3-semdice's hyperparams/{ALGO}.yml is not installed with this package: pass -conf FILE."
             )
         return str(path)
-    if not path.is_file():
-        return None
-    entries = yaml.safe_load(path.read_text()) or {}
-    return str(path) if env_id in entries or "default" in entries else None
+    shipped = shipped_conf_file(algo, env_id)
+    return None if shipped is None else str(shipped)
 
 
 def with_default_conf(argv: Sequence[str]) -> list[str]:
     """
     :param argv: rl_zoo3 train arguments
-    :return: the same, with ``-conf`` of :func:`default_conf_file` first when neither ``-conf`` nor ``--conf-file`` is given
+    :return: the same, with ``-conf`` of :func:`default_conf_file` first when neither ``-conf`` nor ``--conf-file``
+        is given
     """
     if any(arg.startswith(("-conf", "--conf")) for arg in argv):
         return list(argv)
@@ -137,7 +130,8 @@ def _rendering_advice() -> Iterator[None]:
         backend = os.environ.get("MUJOCO_GL", "unset")
         raise ValueError(
             f"Rendering needs an OpenGL backend, and MUJOCO_GL={backend} gives none ({error}). "
-            "Set MUJOCO_GL=egl (headless, with a GPU driver) or MUJOCO_GL=osmesa (software); enjoy also takes --no-render."
+            "Set MUJOCO_GL=egl (headless, with a GPU driver) or MUJOCO_GL=osmesa (software); "
+            "enjoy also takes --no-render."
         ) from None
 
 

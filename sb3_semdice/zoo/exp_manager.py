@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
@@ -14,8 +13,10 @@ from rl_zoo3.exp_manager import ExperimentManager
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_semdice.evaluation import EntropyEvalCallback
-from sb3_semdice.finetune import ALGOS as FINETUNE_ALGOS
-from sb3_semdice.finetune import WarmStart, init_from_semdice, warm_start_class
+from sb3_semdice.finetune.handoff import init_from_semdice
+from sb3_semdice.finetune.pretrained import ALGOS as FINETUNE_ALGOS
+from sb3_semdice.finetune.pretrained import check_pretrained
+from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
 from sb3_semdice.zoo.callbacks import EntropyTrialEvalCallback, entropy_scale, single_env, states_per_evaluation
 from sb3_semdice.zoo.registration import ALGO
 
@@ -83,8 +84,10 @@ class SEMDICEExperimentManager(ExperimentManager):
             )
         if self.continue_training:
             problems.append("--pretrained and -i/--trained-agent both give the initial weights: pass one of them.")
-        if not (os.path.isfile(pretrained) or os.path.isfile(f"{pretrained}.zip")):
-            problems.append(f"--pretrained {pretrained}: no such file (pass the .zip that SEMDICE training saved).")
+        try:
+            check_pretrained(pretrained)
+        except (FileNotFoundError, ValueError) as error:
+            problems.append(f"--pretrained {pretrained}: {error}")
         if self.warm_start is not None and not isinstance(self.warm_start, WarmStart):
             problems.append(f"warm_start must be a WarmStart, True or False, not {self.warm_start!r}.")
         if problems:
@@ -95,8 +98,11 @@ class SEMDICEExperimentManager(ExperimentManager):
         """Have rl_zoo3 build the algorithm's warm-start class, given the pre-trained model and the warm start."""
         algos = rl_zoo3.exp_manager.ALGOS
         original = algos[self.algo]
-        algos[self.algo] = functools.partial(
-            warm_start_class(original), pretrained=self.pretrained, warm_start=self.warm_start
+        # rl_zoo3's table holds classes; it only calls them. _check_pretrained made this algorithm SAC, TD3 or DDPG.
+        algos[self.algo] = functools.partial(  # type: ignore[assignment]
+            warm_start_class(original),  # type: ignore[arg-type]
+            pretrained=self.pretrained,
+            warm_start=self.warm_start,
         )
         try:
             yield

@@ -44,26 +44,26 @@ def sample_semdice_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     return convert_semdice_params(trial.params)
 
 
-def convert_semdice_params(params: dict[str, Any]) -> dict[str, Any]:
+def convert_semdice_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     """
     Turn the values :func:`sample_semdice_params` draws into SEMDICE's arguments; rl_zoo3 also
     calls it when ``--trial-id`` loads a trial from a study.
 
-    :param params: a trial's ``params``
+    :param sampled_params: a trial's ``params`` (rl_zoo3's converter signature)
     :return: keyword arguments of ``SEMDICE``
     """
-    width = params["net_width"]
-    ent_coef = params["ent_coef"]
+    width = sampled_params["net_width"]
+    ent_coef = sampled_params["ent_coef"]
     return {
-        "learning_rate": params["learning_rate"],
-        "batch_size": 2 ** params["batch_size_pow"],
-        "gamma": 1 - params["one_minus_gamma"],
-        "train_freq": params["train_freq"],
-        "alpha": params["alpha"],
-        "f_divergence": params["f_divergence"],
-        "knn_k": params["knn_k"],
+        "learning_rate": sampled_params["learning_rate"],
+        "batch_size": 2 ** sampled_params["batch_size_pow"],
+        "gamma": 1 - sampled_params["one_minus_gamma"],
+        "train_freq": sampled_params["train_freq"],
+        "alpha": sampled_params["alpha"],
+        "f_divergence": sampled_params["f_divergence"],
+        "knn_k": sampled_params["knn_k"],
         # Studies from before the knob existed searched without it.
-        "knn_standardize": params.get("knn_standardize", False),
+        "knn_standardize": sampled_params.get("knn_standardize", False),
         "ent_coef": ent_coef if ent_coef.startswith("auto") else float(ent_coef),
         "policy_kwargs": {"net_arch": [width, width], "state_net_arch": [width, width]},
     }

@@ -1,0 +1,3 @@
+from sb3_semdice.finetune.cli import main
+
+main()

@@ -1,0 +1,227 @@
+"""
+The hand-off of a pre-trained SEMDICE actor to an ordinary SB3 ``SAC`` or ``TD3``.
+
+SEMDICE's actor is SB3's own SAC ``Actor``, so the hand-off to SAC is an exact weight copy. TD3's
+deterministic actor is one MLP ending in tanh; it receives SEMDICE's mean path (latent network and
+mean head), so that its actions equal SEMDICE's deterministic actions tanh(mu(s)). ``DDPG`` is a
+``TD3`` in SB3 and is handed off the same way (URLB fine-tunes with DDPG).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, cast
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC, TD3
+from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.sac.policies import SACPolicy
+from stable_baselines3.td3.policies import TD3Policy
+from torch import nn
+
+import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids that make_finetune_model and the CLI take)
+from sb3_semdice.common.buffers import DictDICEReplayBuffer
+from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
+from sb3_semdice.finetune.warm_start import WarmStart, _WarmStartMixin, warm_start_class
+from sb3_semdice.semdice import SEMDICE
+
+# Settings that the algorithm, not the policy, passes on: they are fixed by an algorithm argument.
+_ALGORITHM_ARGUMENTS = ("use_sde",)
+
+
+def finetune_kwargs(algo: str | type[SAC] | type[TD3], pretrained: SEMDICE | str | os.PathLike) -> dict[str, Any]:
+    """
+    The constructor arguments that give a SAC/TD3 model the networks of a SEMDICE model,
+    so that :func:`init_from_semdice` can copy them.
+
+    :param algo: the algorithm to build (``"sac"``, ``"td3"``, ``"ddpg"`` or the class)
+    :param pretrained: a SEMDICE instance or the path of its zip
+    :return: ``policy``, ``policy_kwargs``, ``use_sde`` for SAC, and for Dict observations ``replay_buffer_class``
+    """
+    algo_class = resolve_algo(algo)
+    semdice = load_semdice(pretrained)
+    policy = semdice.policy
+    policy_kwargs: dict[str, Any] = {
+        "net_arch": policy.net_arch,
+        "activation_fn": policy.activation_fn,
+        "features_extractor_class": policy.features_extractor_class,
+        "features_extractor_kwargs": policy.features_extractor_kwargs,
+        "normalize_images": policy.normalize_images,
+    }
+    kwargs: dict[str, Any] = {"policy": "MlpPolicy", "policy_kwargs": policy_kwargs}
+    if isinstance(semdice.observation_space, spaces.Dict):
+        # SB3's DictReplayBuffer indexes every entry as [batch, env, :], which fails on scalar entries
+        # such as dm-control walker's height; SEMDICE's Dict buffer gathers entries of any shape.
+        kwargs.update(policy="MultiInputPolicy", replay_buffer_class=DictDICEReplayBuffer)
+    if issubclass(algo_class, SAC):
+        policy_kwargs.update({key: policy.actor_kwargs[key] for key in ("log_std_init", "use_expln", "clip_mean")})
+        kwargs["use_sde"] = semdice.use_sde
+    return kwargs
+
+
+def make_finetune_model(
+    algo: str | type[SAC] | type[TD3],
+    env: GymEnv | str,
+    pretrained: SEMDICE | str | os.PathLike,
+    copy_critic: bool = False,
+    warm_start: WarmStart | bool | None = True,
+    **kwargs: Any,
+) -> SAC | TD3:
+    """
+    Build a SAC/TD3 model with SEMDICE's architecture (and, for Dict observations, a replay buffer
+    that stores scalar entries), initialise it from SEMDICE, and by default warm-start it.
+
+    :param algo: ``"sac"``, ``"td3"``, ``"ddpg"`` or the class
+    :param env: the downstream environment (its spaces must be those SEMDICE was pre-trained on)
+    :param pretrained: a SEMDICE instance or the path of its zip
+    :param copy_critic: also initialise the Q networks' hidden layers (see :func:`init_from_semdice`)
+    :param warm_start: ``True`` for :class:`WarmStart`'s defaults, a :class:`WarmStart`, or ``False`` / ``None``
+        for the plain hand-off: the algorithm's own class,
+        which starts with SB3's uniform warm-up and settings
+    :param kwargs: further arguments of the algorithm (``learning_rate``, ``seed``, ``device``, ...);
+        entries of ``policy_kwargs`` override the architecture read from SEMDICE, and the hand-off
+        refuses those that make the networks differ
+    :return: the initialised model: a :class:`WarmStartSAC` / :class:`WarmStartTD3` / :class:`WarmStartDDPG`
+        with a warm start, whose saved zip the base class loads
+    """
+    algo_class = resolve_algo(algo)
+    semdice = load_semdice(pretrained)
+    matching = finetune_kwargs(algo_class, semdice)
+    policy_kwargs = {**matching.pop("policy_kwargs"), **kwargs.pop("policy_kwargs", {})}
+    kwargs = {**matching, **kwargs, "policy_kwargs": policy_kwargs}
+    if not warm_start:
+        model = algo_class(env=env, **kwargs)
+    else:
+        config = WarmStart() if warm_start is True else warm_start
+        model = warm_start_class(algo_class)(env=env, pretrained=semdice, warm_start=config, **kwargs)
+    return init_from_semdice(model, semdice, copy_critic=copy_critic)
+
+
+def init_from_semdice(
+    model: SAC | TD3, pretrained: SEMDICE | str | os.PathLike, copy_critic: bool = False
+) -> SAC | TD3:
+    """
+    Initialise a SAC/TD3 model's actor from a pre-trained SEMDICE actor, in place.
+
+    SAC gets SEMDICE's actor exactly (features extractor, latent network, mean and log-std heads);
+    TD3's actor and actor target get its mean path. The weights are copied into the model's own
+    modules, so the model's optimizers keep optimising them; their Adam moments for the copied
+    weights are reset, since they belonged to other weights.
+
+    :param model: a SAC or TD3 (or DDPG) model with SEMDICE's observation space, action space
+        and actor architecture (:func:`make_finetune_model` builds one)
+    :param pretrained: a SEMDICE instance or the path of its zip
+    :param copy_critic: also copy the hidden layers of SEMDICE's Q networks into the model's
+        (URLB's ``init_critic``). Their output layers stay fresh: SEMDICE's Q estimates
+        mu(s) + gamma nu(s'), which says nothing of the task's return. The model keeps its own number of
+        Q networks (SAC's and TD3's twin minimum guards their bootstrapped targets, which SEMDICE's Q has
+        not): its head i gets SEMDICE's head ``i % n_critics``, so one SEMDICE head fills both. The critic
+        target is synced.
+    :return: the model
+    :raises ValueError: when the spaces or the architectures differ, naming the difference and the fix
+    """
+    if not isinstance(model, (SAC, TD3)):
+        raise ValueError(f"SEMDICE hands off to SAC or TD3 (or DDPG), not {type(model).__name__}.")
+    semdice = load_semdice(pretrained)
+    _check_compatible(model, semdice, copy_critic)
+    if isinstance(model, SAC):
+        model.actor.load_state_dict(semdice.actor.state_dict())
+    else:
+        _copy_mean_path(model, semdice)
+    _forget_optimizer_state(model.actor.optimizer, model.actor)
+    if copy_critic:
+        _copy_critic_hidden_layers(model, semdice)
+        _forget_optimizer_state(model.critic.optimizer, model.critic)
+    return model
+
+
+def _copy_mean_path(model: TD3, semdice: SEMDICE) -> None:
+    """Copy SEMDICE's latent network and mean head into TD3's actor, which applies tanh to their output as SAC does."""
+    model.actor.features_extractor.load_state_dict(semdice.actor.features_extractor.state_dict())
+    sources = _linear_layers(semdice.actor.latent_pi, semdice.actor.mu)
+    for target, source in zip(_linear_layers(model.actor.mu), sources, strict=True):
+        target.load_state_dict(source.state_dict())
+    model.actor_target.load_state_dict(model.actor.state_dict())
+
+
+def _copy_critic_hidden_layers(model: SAC | TD3, semdice: SEMDICE) -> None:
+    # A features extractor shared with the actor already holds the actor's copy.
+    if model.critic.features_extractor is not model.actor.features_extractor:
+        source_extractor = semdice.critic.features_extractor
+        model.critic.features_extractor.load_state_dict(source_extractor.state_dict())  # type: ignore[union-attr]
+    # SEMDICE's Q head i (cyclically), in the layout of SB3's q_networks[i], with the model's own output layer.
+    # SB3 types q_networks as plain modules; each is an nn.Sequential.
+    for index, target_q in enumerate(cast(list[nn.Sequential], model.critic.q_networks)):
+        state = semdice.critic.q_network_state_dict(index % semdice.critic.n_critics)
+        state.update({f"{len(target_q) - 1}.{key}": value for key, value in target_q[-1].state_dict().items()})
+        target_q.load_state_dict(state)
+    model.critic_target.load_state_dict(model.critic.state_dict())
+
+
+def _linear_layers(*modules: nn.Module) -> list[nn.Linear]:
+    return [layer for module in modules for layer in module.modules() if isinstance(layer, nn.Linear)]
+
+
+def _forget_optimizer_state(optimizer: th.optim.Optimizer, module: nn.Module) -> None:
+    for parameter in module.parameters():
+        optimizer.state.pop(parameter, None)
+
+
+def _check_compatible(model: SAC | TD3, semdice: SEMDICE, copy_critic: bool) -> None:
+    """Raise one ValueError listing every difference that would make the copy fail or be inexact."""
+    # A warm-start class takes its algorithm's arguments: name the algorithm.
+    name = next(cls.__name__ for cls in type(model).__mro__ if not issubclass(cls, _WarmStartMixin))
+    problems = [
+        f"the {kind} spaces differ: SEMDICE was pre-trained with {expected}, the {name} model has {got}. "
+        "Fine-tune on a task of the pre-training domain (e.g. urlb/walker-walk-v0 after urlb/walker-pretrain-v0)."
+        for kind, expected, got in (
+            ("observation", semdice.observation_space, model.observation_space),
+            ("action", semdice.action_space, model.action_space),
+        )
+        if expected != got
+    ]
+    if isinstance(model, TD3) and semdice.use_sde:
+        problems.append(
+            f"SEMDICE's actor uses gSDE, whose clipped mean {name}'s actor cannot represent: "
+            "fine-tune with SAC(use_sde=True)."
+        )
+    settings = _settings(model.policy, copy_critic)
+    for key, expected in _settings(semdice.policy, copy_critic).items():
+        got = settings.get(key, expected)
+        if got != expected:
+            # net_arch is compared as the layers it builds, but the fix is SEMDICE's own argument.
+            value = describe_setting(semdice.policy.net_arch if key == "net_arch" else expected)
+            fix = f"{key}={value}" if key in _ALGORITHM_ARGUMENTS else f"policy_kwargs=dict({key}={value})"
+            problems.append(
+                f"{key} differs: SEMDICE's is {describe_setting(expected)}, "
+                f"the {name} model's {describe_setting(got)}. "
+                f"Pass {fix} to {name} (make_finetune_model reads it from the SEMDICE model)."
+            )
+    if problems:
+        raise ValueError("Cannot initialise the model from SEMDICE:\n- " + "\n- ".join(problems))
+
+
+def _settings(policy: SACPolicy | TD3Policy, copy_critic: bool) -> dict[str, Any]:
+    """What the copied networks' shapes and outputs depend on, by the constructor argument that sets it."""
+    actor_kwargs, critic_kwargs = policy.actor_kwargs, policy.critic_kwargs
+    settings = {
+        "features_extractor_class": policy.features_extractor_class,
+        "features_extractor_kwargs": policy.features_extractor_kwargs,
+        "normalize_images": policy.normalize_images,
+        "net_arch": actor_kwargs["net_arch"],
+        "activation_fn": actor_kwargs["activation_fn"],
+    }
+    if copy_critic:
+        settings["net_arch"] = {"pi": actor_kwargs["net_arch"], "qf": critic_kwargs["net_arch"]}
+    # SAC's stochastic head; TD3's actor has none.
+    if "use_sde" in actor_kwargs:
+        settings["use_sde"] = actor_kwargs["use_sde"]
+        if actor_kwargs["use_sde"]:
+            settings.update(use_expln=actor_kwargs["use_expln"], clip_mean=actor_kwargs["clip_mean"])
+    return settings
+
+
+def describe_setting(value: Any) -> str:
+    """:return: a setting as users write it: a class by its name, anything else by its repr"""
+    return value.__name__ if isinstance(value, type) else repr(value)

@@ -1,0 +1,384 @@
+"""
+The warm start of a SAC/TD3 model fine-tuned from SEMDICE: :class:`WarmStart` says how the model starts,
+:class:`WarmStartSAC` / :class:`WarmStartTD3` / :class:`WarmStartDDPG` run it in SB3's off-policy loop.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3 import DDPG, SAC, TD3
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, VectorizedActionNoise
+from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.sac.policies import Actor
+
+from sb3_semdice.common.validation import is_int, is_real
+from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
+from sb3_semdice.semdice import SEMDICE
+
+ANCHORS = ("mean", "kl")
+# Replay states on which the pre-trained actor's entropy / std is measured when the updates start.
+_EXPLORATION_STATES = 1024
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """
+    How a SAC/TD3 model fine-tuned from SEMDICE starts, so that its first updates keep what pre-training learned
+    instead of replacing the pre-trained actor with what a fresh critic's first noisy gradients say.
+    The defaults were chosen on tuning seed 100, apart from the fine-tuning study's reported seeds: the anchor's
+    weight and decay by ``scripts/tune_warm_start.py``, which elements are on by the ablation block of
+    ``scripts/finetune_study.py`` (README, "How the warm start's defaults were chosen").
+
+    :param policy_warmup: collect the first ``learning_starts`` env steps (SB3's warm-up, with no updates)
+        with the pre-trained policy instead of SB3's uniform random actions: SAC samples its actor,
+        TD3/DDPG take the actor's mean plus the configured action noise
+    :param critic_warmup_steps: the first this many gradient steps update the critic only; the actor
+        and SAC's entropy coefficient stay exactly as they were
+    :param match_exploration: when the updates start, measure the pre-trained actor on replay states and
+        explore as it does: SAC's target entropy becomes its entropy (SB3's default: -dim(A)) and the
+        entropy coefficient starts at ``initial_ent_coef`` (SB3's default: 1.0); TD3/DDPG's action noise
+        becomes Gaussian with its per-dimension std of the squashed actions
+    :param initial_ent_coef: SAC's entropy coefficient when the updates start (with ``match_exploration``).
+        The coefficient weighs entropy against the task's reward, which the pre-trained actor says nothing
+        of, so it is a setting rather than a measurement; small, as dm-control rewards are at most 1 a step
+    :param anchor: a penalty on the actor for moving away from the pre-trained actor on replay states:
+        ``"mean"`` (squared distance of the squashed means), ``"kl"`` (SAC only: KL(pre-trained || actor)
+        of the Gaussians, which tanh leaves unchanged) or ``None``
+    :param anchor_weight: the penalty's weight at the first actor update after the critic warm-up
+    :param anchor_steps: the weight decays linearly to 0 over this many actor updates; by default more than the
+        fine-tuning study's 6 000 actor updates, as the pre-trained walker forgot once the weight reached 0
+    :param actor_lr_ramp_steps: the actor's learning rate rises linearly from 1 / this to its full value
+        over this many actor updates after the critic warm-up (0: no ramp)
+    """
+
+    policy_warmup: bool = True
+    critic_warmup_steps: int = 1000
+    match_exploration: bool = True
+    initial_ent_coef: float = 0.01
+    anchor: str | None = "mean"
+    anchor_weight: float = 5.0
+    anchor_steps: int = 20_000
+    actor_lr_ramp_steps: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("policy_warmup", "match_exploration"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"WarmStart {name} must be True or False, not {getattr(self, name)!r}.")
+        for name in ("critic_warmup_steps", "anchor_steps", "actor_lr_ramp_steps"):
+            value = getattr(self, name)
+            if not is_int(value) or value < 0:
+                raise ValueError(f"WarmStart {name} must be an int >= 0 (a number of updates), not {value!r}.")
+        if self.anchor not in (*ANCHORS, None):
+            raise ValueError(f"WarmStart anchor must be one of {', '.join(ANCHORS)} or None, not {self.anchor!r}.")
+        if not is_real(self.anchor_weight) or not 0 <= self.anchor_weight < float("inf"):
+            raise ValueError(f"WarmStart anchor_weight must be a finite number >= 0, not {self.anchor_weight!r}.")
+        if self.anchor is not None and self.anchor_weight > 0 and self.anchor_steps == 0:
+            raise ValueError("WarmStart anchor_steps must be > 0 with an anchor: the weight decays to 0 over them.")
+        if not isinstance(self.initial_ent_coef, (int, float)) or not 0 < self.initial_ent_coef < float("inf"):
+            raise ValueError(f"WarmStart initial_ent_coef must be a finite number > 0, not {self.initial_ent_coef!r}.")
+
+    def anchor_weight_at(self, actor_update: int) -> float:
+        """
+        :param actor_update: actor updates since the critic warm-up ended (0 for the first)
+        :return: the anchor's weight at that update: ``anchor_weight`` decaying linearly to 0 at ``anchor_steps``
+        """
+        if self.anchor is None or self.anchor_steps == 0:
+            return 0.0
+        return self.anchor_weight * max(0.0, 1.0 - actor_update / self.anchor_steps)
+
+    def actor_lr_scale_at(self, actor_update: int) -> float:
+        """
+        :param actor_update: actor updates since the critic warm-up ended (0 for the first)
+        :return: the factor on the actor's learning rate at that update, from ``1 / actor_lr_ramp_steps`` up to 1
+        """
+        if self.actor_lr_ramp_steps == 0:
+            return 1.0
+        return min(1.0, (actor_update + 1) / self.actor_lr_ramp_steps)
+
+
+class _WarmStartMixin:
+    """
+    The warm start's changes to SB3's off-policy loop, shared by :class:`WarmStartSAC` and :class:`WarmStartTD3`.
+
+    With ``warm_start=None`` the model is its SB3 base. None of the warm start's state is saved, so the zip is
+    the base algorithm's: ``SAC.load`` / ``TD3.load`` load it and predict the same.
+    """
+
+    # Set by WarmStartSAC / WarmStartTD3; declared for the type checker.
+    actor: Any
+    replay_buffer: Any
+    logger: Any
+    device: th.device
+    batch_size: int
+    lr_schedule: Schedule
+    _current_progress_remaining: float
+    _n_updates: int
+    _vec_normalize_env: VecNormalize | None
+
+    def __init__(
+        self,
+        *args: Any,
+        pretrained: SEMDICE | str | os.PathLike | None = None,
+        warm_start: WarmStart | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if warm_start is not None and not isinstance(warm_start, WarmStart):
+            raise TypeError(f"warm_start must be a WarmStart or None, not {type(warm_start).__name__}.")
+        self.warm_start = warm_start
+        self._actor_frozen = False
+        self._actor_updates = 0
+        self._exploration_pending = warm_start is not None and warm_start.match_exploration
+        super().__init__(*args, **kwargs)  # type: ignore[call-arg]
+        self.pretrained_actor = (
+            None if pretrained is None else _frozen_actor_copy(load_semdice(pretrained), self.device)
+        )
+        if warm_start is not None:
+            self._check_warm_start(warm_start)
+
+    def _check_warm_start(self, warm_start: WarmStart) -> None:
+        needs_pretrained = [name for name in ("anchor", "match_exploration") if getattr(warm_start, name)]
+        if self.pretrained_actor is None and needs_pretrained:
+            raise ValueError(
+                f"WarmStart {' and '.join(needs_pretrained)} need the pre-trained model: "
+                "pass pretrained=<SEMDICE model or zip>, or WarmStart(anchor=None, match_exploration=False)."
+            )
+
+    def _excluded_save_params(self) -> list[str]:
+        # The warm start is a one-off at the start of fine-tuning: the zip stays the base algorithm's.
+        extra = ["warm_start", "pretrained_actor", "_actor_frozen", "_actor_updates", "_exploration_pending"]
+        return super()._excluded_save_params() + extra  # type: ignore[misc]
+
+    def _setup_model(self) -> None:
+        super()._setup_model()  # type: ignore[misc]
+        # SB3's train() has no hook between the actor's backward pass and its step, where the anchor's gradient goes.
+        self.actor.optimizer.register_step_pre_hook(self._before_actor_step)
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.warm_start is not None and self.warm_start.policy_warmup:
+            # SB3 acts uniformly at random before learning_starts; the updates still wait for it.
+            learning_starts = 0
+        return super()._sample_action(learning_starts, action_noise, n_envs)  # type: ignore[misc]
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        if self.warm_start is None:
+            super().train(gradient_steps, batch_size)  # type: ignore[misc]
+            return
+        if self._exploration_pending:
+            self._match_exploration(self._replay_observations(_EXPLORATION_STATES))
+            self._exploration_pending = False
+        critic_only = min(gradient_steps, max(0, self.warm_start.critic_warmup_steps - self._n_updates))
+        if critic_only > 0:
+            with self._frozen_actor():
+                super().train(critic_only, batch_size)  # type: ignore[misc]
+        if gradient_steps > critic_only:
+            super().train(gradient_steps - critic_only, batch_size)  # type: ignore[misc]
+        self.logger.record("train/phase", self.warm_start_phase)
+
+    @property
+    def warm_start_phase(self) -> str:
+        """
+        The phase of the latest gradient step: ``"policy_warmup"`` before the first, ``"critic_only"`` in the
+        critic warm-up, ``"transition"`` while the anchor weighs or the actor's learning rate ramps up,
+        ``"free"`` after (and without a warm start)
+        """
+        if self.warm_start is None:
+            return "free"
+        if self._n_updates == 0:
+            return "policy_warmup"
+        if self._n_updates <= self.warm_start.critic_warmup_steps:
+            return "critic_only"
+        update = max(0, self._actor_updates - 1)
+        if self.warm_start.anchor_weight_at(update) > 0 or self.warm_start.actor_lr_scale_at(update) < 1:
+            return "transition"
+        return "free"
+
+    @contextmanager
+    def _frozen_actor(self) -> Iterator[None]:
+        """Leave the actor exactly as it is: with no gradient, its optimizer's step skips every parameter."""
+        trainable = [parameter.requires_grad for parameter in self.actor.parameters()]
+        self.actor.requires_grad_(False)
+        self._actor_frozen = True
+        try:
+            yield
+        finally:
+            self._actor_frozen = False
+            for parameter, requires_grad in zip(self.actor.parameters(), trainable, strict=True):
+                parameter.requires_grad_(requires_grad)
+
+    def _before_actor_step(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        """Scale the actor's learning rate and add the anchor's gradient, just before each actor update."""
+        if self.warm_start is None or self._actor_frozen:
+            return
+        update, self._actor_updates = self._actor_updates, self._actor_updates + 1
+        learning_rate = self.lr_schedule(self._current_progress_remaining) * self.warm_start.actor_lr_scale_at(update)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate
+        if self.pretrained_actor is None:
+            return
+        weight = self.warm_start.anchor_weight_at(update)
+        observations = self._replay_observations(self.batch_size)
+        with th.set_grad_enabled(weight > 0):
+            distance = self._distance_to_pretrained(observations, self.warm_start.anchor or "mean")
+            if weight > 0:
+                (weight * distance).backward()
+        self.logger.record("train/anchor_weight", weight)
+        self.logger.record("train/anchor_distance", distance.item())
+
+    def _replay_observations(self, n: int) -> th.Tensor | dict[str, th.Tensor]:
+        return self.replay_buffer.sample(n, env=self._vec_normalize_env).observations
+
+    def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
+        raise NotImplementedError
+
+    def _distance_to_pretrained(self, observations: th.Tensor | dict[str, th.Tensor], kind: str) -> th.Tensor:
+        raise NotImplementedError
+
+
+def _frozen_actor_copy(semdice: SEMDICE, device: th.device) -> Actor:
+    """
+    :return: a copy of SEMDICE's actor that no optimizer holds (a deep copy fails on its distribution's
+        cached tensors)
+    """
+    actor = semdice.policy.make_actor()
+    actor.load_state_dict(semdice.actor.state_dict())
+    return actor.to(device).requires_grad_(False)
+
+
+class WarmStartSAC(_WarmStartMixin, SAC):
+    """
+    SB3's SAC, fine-tuned from a SEMDICE model with a :class:`WarmStart`. What it changes, and only with a
+    ``warm_start``: the warm-up actions (the policy's, not uniform), the first ``critic_warmup_steps``
+    gradient steps (critic only), the target entropy and the entropy coefficient's value when the updates
+    start, the actor's learning rate during its ramp, and an anchor term added to the actor's gradient.
+    It logs ``train/phase``, ``train/anchor_weight`` and ``train/anchor_distance`` (with a pre-trained model).
+    Nothing of this is saved: load the zip with ``SAC.load``.
+
+    :param args: SAC's arguments
+    :param pretrained: the SEMDICE model (or zip) the actor was initialised from (:func:`init_from_semdice`):
+        the anchor's reference and the exploration to match; a frozen copy of its actor is kept
+    :param warm_start: the warm start, or ``None`` for SB3's SAC
+    :param kwargs: SAC's keyword arguments
+    """
+
+    def _check_warm_start(self, warm_start: WarmStart) -> None:
+        super()._check_warm_start(warm_start)
+        if warm_start.anchor == "kl" and self.use_sde:
+            raise ValueError("WarmStart anchor='kl' needs SAC's Gaussian actor, not gSDE: use anchor='mean'.")
+
+    @contextmanager
+    def _frozen_actor(self) -> Iterator[None]:
+        # SB3's SAC uses the fixed coefficient ent_coef_tensor when it has no coefficient optimizer.
+        optimizer = self.ent_coef_optimizer
+        if optimizer is not None:
+            self.ent_coef_optimizer = None
+            # SB3 types log_ent_coef as optional; it is set whenever the coefficient has an optimizer.
+            self.ent_coef_tensor = th.exp(self.log_ent_coef.detach())  # type: ignore[union-attr]
+        try:
+            with super()._frozen_actor():
+                yield
+        finally:
+            if optimizer is not None:
+                self.ent_coef_optimizer = optimizer
+                del self.ent_coef_tensor
+
+    def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
+        with th.no_grad():
+            _, log_prob = self.pretrained_actor.action_log_prob(observations)  # type: ignore[union-attr]
+        self.target_entropy = float(-log_prob.mean())
+        if self.ent_coef_optimizer is not None:
+            with th.no_grad():
+                self.log_ent_coef.fill_(np.log(self.warm_start.initial_ent_coef))  # type: ignore[union-attr]
+        else:
+            self.ent_coef_tensor = th.tensor(float(self.warm_start.initial_ent_coef), device=self.device)  # type: ignore[union-attr]
+        if self.verbose >= 1:
+            print(
+                f"Warm start: target entropy {self.target_entropy:.3f} (the pre-trained actor's), "
+                f"entropy coefficient from {self.warm_start.initial_ent_coef}"  # type: ignore[union-attr]
+            )
+
+    def _distance_to_pretrained(self, observations: th.Tensor | dict[str, th.Tensor], kind: str) -> th.Tensor:
+        mean, log_std, _ = self.actor.get_action_dist_params(observations)
+        with th.no_grad():
+            reference_mean, reference_log_std, _ = self.pretrained_actor.get_action_dist_params(observations)  # type: ignore[union-attr]
+        if kind == "kl":
+            # KL(N(m0, s0) || N(m, s)) per dimension; tanh, a bijection, leaves it unchanged.
+            kl = log_std - reference_log_std
+            kl = kl + (th.exp(2 * reference_log_std) + (reference_mean - mean) ** 2) / (2 * th.exp(2 * log_std)) - 0.5
+            return kl.sum(dim=-1).mean()
+        return ((th.tanh(mean) - th.tanh(reference_mean)) ** 2).sum(dim=-1).mean()
+
+
+class WarmStartTD3(_WarmStartMixin, TD3):
+    """
+    SB3's TD3, fine-tuned from a SEMDICE model with a :class:`WarmStart`. What it changes, and only with a
+    ``warm_start``: the warm-up actions (the actor's mean plus the configured action noise, not uniform),
+    the first ``critic_warmup_steps`` gradient steps (critic only), the action noise when the updates start,
+    the actor's learning rate during its ramp, and an anchor term added to the actor's gradient. It logs
+    ``train/phase``, ``train/anchor_weight`` and ``train/anchor_distance`` (with a pre-trained model).
+    Nothing of this is saved: load the zip with ``TD3.load``.
+
+    :param args: TD3's arguments
+    :param pretrained: the SEMDICE model (or zip) the actor was initialised from (:func:`init_from_semdice`):
+        the anchor's reference and the exploration to match; a frozen copy of its (stochastic) actor is kept
+    :param warm_start: the warm start, or ``None`` for SB3's TD3
+    :param kwargs: TD3's keyword arguments
+    """
+
+    def _check_warm_start(self, warm_start: WarmStart) -> None:
+        super()._check_warm_start(warm_start)
+        if warm_start.anchor == "kl":
+            raise ValueError(
+                f"WarmStart anchor='kl' needs a stochastic actor, not {type(self).__name__}'s: use anchor='mean'."
+            )
+
+    def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
+        with th.no_grad():
+            actions, other_actions = (self.pretrained_actor(observations) for _ in range(2))  # type: ignore[misc]
+        # Two independent draws per state: E[(a - a')^2] / 2 is the variance of the actions given the state.
+        std = th.sqrt(((actions - other_actions) ** 2).mean(dim=0) / 2).cpu().numpy()
+        noise: ActionNoise = NormalActionNoise(np.zeros_like(std), std)
+        self.action_noise = VectorizedActionNoise(noise, self.n_envs) if self.n_envs > 1 else noise
+        if self.verbose >= 1:
+            print(f"Warm start: Gaussian action noise with the pre-trained actor's std {np.round(std, 3).tolist()}")
+
+    def _distance_to_pretrained(self, observations: th.Tensor | dict[str, th.Tensor], kind: str) -> th.Tensor:
+        with th.no_grad():
+            reference_mean, _, _ = self.pretrained_actor.get_action_dist_params(observations)  # type: ignore[union-attr]
+        return ((self.actor(observations) - th.tanh(reference_mean)) ** 2).sum(dim=-1).mean()
+
+
+class WarmStartDDPG(WarmStartTD3, DDPG):
+    """:class:`WarmStartTD3` with DDPG's settings (SB3's DDPG is a TD3); load its zip with ``DDPG.load``."""
+
+
+WARM_START_CLASSES: dict[type[SAC] | type[TD3], type[WarmStartSAC] | type[WarmStartTD3]] = {
+    SAC: WarmStartSAC,
+    TD3: WarmStartTD3,
+    DDPG: WarmStartDDPG,
+}
+
+
+def warm_start_class(algo: str | type[SAC] | type[TD3]) -> type[WarmStartSAC] | type[WarmStartTD3]:
+    """
+    :param algo: ``"sac"``, ``"td3"``, ``"ddpg"``, one of those classes, or a warm-start class
+    :return: its warm-start class (:class:`WarmStartSAC`, :class:`WarmStartTD3` or :class:`WarmStartDDPG`)
+    """
+    algo_class = resolve_algo(algo)
+    if issubclass(algo_class, (WarmStartSAC, WarmStartTD3)):
+        return algo_class
+    if algo_class not in WARM_START_CLASSES:
+        raise ValueError(
+            f"The warm start is written for SAC, TD3 and DDPG, not their subclass {algo_class.__name__}: "
+            "pass warm_start=False for the plain hand-off."
+        )
+    return WARM_START_CLASSES[algo_class]
