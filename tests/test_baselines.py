@@ -1,22 +1,27 @@
 """Baselines: APT's intrinsic reward against a hand computation, APT learning without env rewards, the
-random policy, and the URLB benchmark script end to end at a tiny size."""
+random policy, and the URLB pre-training benchmark (its runs, and the command end to end) at a tiny size."""
 
 import inspect
 import json
 import math
+import runpy
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from script_modules import load_script
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from tqdm import tqdm
 
 import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
 from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
+from sb3_semdice.experiments import pretraining
+from sb3_semdice.experiments.grid import load_json, run_grid, save_json
+from sb3_semdice.experiments.pretraining import PretrainingSettings
 
 TINY = {"learning_starts": 100, "batch_size": 32, "knn_k": 4, "policy_kwargs": {"net_arch": [16, 16]}}
 
@@ -98,12 +103,12 @@ def _actor_after_training(algo, env, **kwargs) -> list[th.Tensor]:
 def test_apt_training_ignores_env_rewards():
     plain = _actor_after_training(APT, gym.make("Pendulum-v1"), **TINY)
     changed = _actor_after_training(APT, _ChangedReward(gym.make("Pendulum-v1")), **TINY)
-    assert all(th.equal(a, b) for a, b in zip(plain, changed))
+    assert all(th.equal(a, b) for a, b in zip(plain, changed, strict=True))
     # The check can fail: SAC itself, which reads the rewards, trains differently.
     sac_kwargs = {key: value for key, value in TINY.items() if key != "knn_k"}
     sac_plain = _actor_after_training(SAC, gym.make("Pendulum-v1"), **sac_kwargs)
     sac_changed = _actor_after_training(SAC, _ChangedReward(gym.make("Pendulum-v1")), **sac_kwargs)
-    assert not all(th.equal(a, b) for a, b in zip(sac_plain, sac_changed))
+    assert not all(th.equal(a, b) for a, b in zip(sac_plain, sac_changed, strict=True))
 
 
 def test_apt_learns_on_urlb_walker():
@@ -143,39 +148,46 @@ def test_random_policy():
     assert np.unique(actions[:, 0]).size == 200 and actions.std(axis=0).min() > 0.4  # uniform on [-1, 1]: 0.58
 
 
-def _load_benchmark_script():
-    return load_script("benchmark_urlb")
-
-
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 # SEMDICE's networks at the size the test gives APT with --net-arch.
 SMALL_SEMDICE = {"net_arch": [16, 16], "state_net_arch": [16, 16]}
 
 
-def test_benchmark_script_refuses_unequal_networks(capsys):
-    benchmark = _load_benchmark_script()
+def _command(name: str) -> dict:
+    """:return: the functions of the command ``scripts/<name>.py`` (its ``main``, its ``parse_args``), for the tests
+    of its command line and outputs"""
+    return runpy.run_path(str(SCRIPTS / f"{name}.py"))
+
+
+def test_unequal_networks_are_found_and_the_command_refuses_them(capsys):
+    assert "SEMDICE's net_arch is [256, 256], APT's [16, 16]" in pretraining.unmatched_settings(
+        PretrainingSettings(net_arch=[16, 16])
+    )
+    assert pretraining.unmatched_settings(PretrainingSettings()) == []
+    parse_args = _command("benchmark_urlb")["parse_args"]
     with pytest.raises(SystemExit):
-        benchmark.parse_args(["--net-arch", "16", "16"])
+        parse_args(["--net-arch", "16", "16"])
     assert "SEMDICE's net_arch is [256, 256], APT's [16, 16]" in capsys.readouterr().err
     # SEMDICE alone has no one to be unequal to.
-    assert benchmark.parse_args(["--net-arch", "16", "16", "--methods", "semdice", "random"]).net_arch == [16, 16]
+    assert parse_args(["--net-arch", "16", "16", "--methods", "semdice", "random"]).net_arch == [16, 16]
 
 
-def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
-    benchmark = _load_benchmark_script()
+def test_benchmark_command_end_to_end(tmp_path, monkeypatch, capsys):
+    main = _command("benchmark_urlb")["main"]
     output, plot, cache = tmp_path / "out.json", tmp_path / "out.png", tmp_path / "runs.json"
     argv = [
         "--steps", "300", "--eval-points", "1", "--seeds", "0", "--domains", "walker",
         "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
-        "--semdice-kwargs", json.dumps({"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}), "--apt-knn-k", "3",
-        "--output", str(output), "--plot", str(plot), "--cache", str(cache), "--no-progress",
+        "--semdice-kwargs", json.dumps({"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}),
+        "--apt-knn-k", "3", "--output", str(output), "--plot", str(plot), "--cache", str(cache), "--no-progress",
     ]  # fmt: skip
-    benchmark.main([*argv, "--save-models", str(tmp_path / "models")])
+    main([*argv, "--save-models", str(tmp_path / "models")])
     saved = sorted(path.name for path in (tmp_path / "models").iterdir())
     assert saved == ["walker_apt_seed0.zip", "walker_semdice_seed0.zip"]
     result = json.loads(output.read_text())
     assert set(result) == {"config", "walker"}
     assert set(result["walker"]) == {"semdice", "apt", "random"}
-    for method, data in result["walker"].items():
+    for data in result["walker"].values():
         assert data["steps"] == [0, 300]
         assert len(data["entropy"]) == 2 and all(len(per_seed) == 1 for per_seed in data["entropy"])
         assert data["final_entropy"] == data["entropy"][-1]
@@ -210,8 +222,8 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
     def fail(*args, **kwargs):
         raise AssertionError("a cached run was run again")
 
-    monkeypatch.setattr(benchmark, "run_one", fail)
-    benchmark.main(argv)
+    monkeypatch.setattr(pretraining, "run_one", fail)
+    main(argv)
     assert json.loads(output.read_text())["walker"] == result["walker"]
 
     # The cache keeps results, not models: with --save-models, a run whose model is missing is run again.
@@ -222,46 +234,44 @@ def test_benchmark_script_end_to_end(tmp_path, monkeypatch, capsys):
         redone.append((domain, method, seed))
         return runs[next(key for key in runs if key.startswith(f"{domain}/{method}/seed{seed}"))]
 
-    monkeypatch.setattr(benchmark, "run_one", record)
-    benchmark.main([*argv, "--save-models", str(tmp_path / "models")])
+    monkeypatch.setattr(pretraining, "run_one", record)
+    main([*argv, "--save-models", str(tmp_path / "models")])
     assert redone == [("walker", "semdice", 0)]
 
 
 @pytest.mark.parametrize("learning_starts, warns", [(150, False), (200, True)])
-def test_benchmark_warns_only_of_a_run_that_never_updates(tmp_path, recwarn, learning_starts, warns):
+def test_benchmark_warns_only_of_a_run_that_never_updates(recwarn, learning_starts, warns):
     # Two chunks of 100 steps: the first ends inside the warm-up either way, and only a run whose last
     # step does too is worth SEMDICE's warning.
-    _load_benchmark_script().main([
-        "--steps", "200", "--eval-points", "2", "--seeds", "0", "--domains", "walker", "--methods", "semdice",
-        "--n-states", "50", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", str(learning_starts),
-        "--semdice-kwargs", json.dumps({"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}),
-        "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"), "--cache", str(tmp_path / "runs.json"),
-        "--no-progress",
-    ])  # fmt: skip
+    settings = PretrainingSettings(
+        steps=200, eval_points=2, n_states=50, net_arch=[16, 16], batch_size=16, learning_starts=learning_starts,
+        semdice_kwargs={"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE},
+    )  # fmt: skip
+    config = pretraining.run_config(settings, "semdice")
+    with tqdm(disable=True) as progress:
+        pretraining.run_one("walker", "semdice", 0, settings, config, progress)
     assert any("before any update" in str(warning.message) for warning in recwarn) == warns
 
 
-def test_benchmark_processes_can_share_one_cache(tmp_path):
-    benchmark = _load_benchmark_script()
+def test_benchmark_processes_can_share_one_cache(tmp_path, monkeypatch):
     cache = tmp_path / "runs.json"
-    real_run_one = benchmark.run_one
+    real_run_one = pretraining.run_one
 
     def run_one_while_another_process_writes(*args, **kwargs):
-        benchmark.save_json(cache, {**benchmark.load_json(cache), "quadruped/apt/seed0/other": {"entropy": [1.0]}})
+        save_json(cache, {**load_json(cache), "quadruped/apt/seed0/other": {"entropy": [1.0]}})
         return real_run_one(*args, **kwargs)
 
-    benchmark.run_one = run_one_while_another_process_writes
-    benchmark.main([
-        "--steps", "100", "--eval-points", "1", "--seeds", "0", "--domains", "walker", "--methods", "random",
-        "--n-states", "50", "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"),
-        "--cache", str(cache), "--no-progress",
-    ])  # fmt: skip
+    monkeypatch.setattr(pretraining, "run_one", run_one_while_another_process_writes)
+    settings = PretrainingSettings(steps=100, eval_points=1, n_states=50)
+    plan = pretraining.plan_runs(settings, ["walker"], ["random"], [0])
+    with tqdm(disable=True) as progress:
+        assert run_grid(pretraining.grid_runs(plan, settings, cache), cache, progress) == []
     keys = set(json.loads(cache.read_text()))
     assert "quadruped/apt/seed0/other" in keys and any(key.startswith("walker/random/seed0/") for key in keys)
 
 
 def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
-    summary = load_script("summarize_ablations")
+    main = _command("summarize_ablations")["main"]
     folder = tmp_path / "ablations"
     folder.mkdir()
     curve = {"steps": [0, 50, 100], "entropy": [[10.0], [12.0], [11.0]]}
@@ -270,7 +280,7 @@ def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
         "semdice_kwargs": {"knn_dim": 3, "policy_kwargs": {"net_arch": [8, 8], "actor_std": 0.2}},
     }  # fmt: skip
     (folder / "walker_named_wrongly.json").write_text(json.dumps({"config": config, "walker": {"semdice": curve}}))
-    rows = summary.main(["--folder", str(folder), "--plot", str(tmp_path / "ablations.png")])
+    rows = main(["--folder", str(folder), "--plot", str(tmp_path / "ablations.png")])
     assert rows == [
         {
             "domain": "walker", "method": "semdice", "setting": "actor_std=0.2, alpha=2.0, knn_dim=3", "steps": 100,

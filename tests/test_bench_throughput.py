@@ -1,31 +1,42 @@
-"""scripts/bench_throughput.py at its --quick sizes: every measurement runs and reports what the README's tables read."""
+"""The throughput benchmark (sb3_semdice.experiments.throughput), and scripts/bench_throughput.py at its --quick
+sizes: every measurement runs and reports what the README's tables read."""
 
 import json
+import runpy
+from pathlib import Path
 
+import numpy as np
 import pytest
-from script_modules import load_script
+import torch as th
+
+from sb3_semdice.experiments import throughput
+from sb3_semdice.experiments.throughput import ThroughputSettings
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "bench_throughput.py"
 
 
 @pytest.fixture(scope="module")
-def bench():
-    return load_script("bench_throughput")
+def main():
+    """The command's ``main``."""
+    return runpy.run_path(str(SCRIPT))["main"]
 
 
-def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
+def test_quick_run_reports_every_arm_and_writes_its_figures(main, tmp_path):
     out = tmp_path / "throughput.json"
-    report = bench.main(["--quick", "--threads", "1", "--out", str(out)])
+    report = main(["--quick", "--threads", "1", "--out", str(out)])
     assert json.loads(out.read_text()) == report
     assert out.with_suffix(".png").stat().st_size > 0
     assert (tmp_path / "throughput_curve.png").stat().st_size > 0
 
     (row,) = report["results"]
-    assert row["distinct_fraction"] == pytest.approx(bench.expected_distinct_fraction(32, bench.PREFILL_BATCHES * 32))
-    assert set(row["steps_per_second"]) == {"SAC", "SEMDICE", bench.TWIN_Q_HEADS}
+    expected_distinct = throughput.expected_distinct_fraction(32, throughput.PREFILL_BATCHES * 32)
+    assert row["distinct_fraction"] == pytest.approx(expected_distinct)
+    assert set(row["steps_per_second"]) == {"SAC", "SEMDICE", throughput.TWIN_Q_HEADS}
     rounds = report["config"]["rounds"]
     for prefix in ("", "twin_q_heads_"):
         per_round = row[f"{prefix}ratio_per_round"]
         assert len(per_round) == rounds and all(ratio > 0 for ratio in per_round)
-    name = bench.TWIN_Q_HEADS
+    name = throughput.TWIN_Q_HEADS
     assert row["twin_q_heads_ratio"] == pytest.approx(
         row["median_steps_per_second"][name] / row["median_steps_per_second"]["SAC"]
     )
@@ -35,8 +46,8 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
     assert [point["obs_size"] for point in curve["vs_observation_size"]] == report["config"]["curve_obs_sizes"]
     (breakdown,) = report["breakdown"]
     steps = breakdown["semdice_steps_ms"]
-    assert set(steps) == {*bench.UPDATE_STEPS.values(), bench.OPTIMIZER_STEPS, bench.REST}
-    assert all(steps[label] > 0 for label in (*bench.UPDATE_STEPS.values(), bench.OPTIMIZER_STEPS))
+    assert set(steps) == {*throughput.UPDATE_STEPS.values(), throughput.OPTIMIZER_STEPS, throughput.REST}
+    assert all(steps[label] > 0 for label in (*throughput.UPDATE_STEPS.values(), throughput.OPTIMIZER_STEPS))
     assert sum(steps.values()) == pytest.approx(breakdown["semdice_ms_per_update"])
     assert breakdown["sac_ms_per_update"] > 0
     assert (tmp_path / "throughput_breakdown.png").stat().st_size > 0
@@ -45,34 +56,36 @@ def test_quick_run_reports_every_arm_and_writes_its_figures(bench, tmp_path):
         assert memory["ratio"]["full"] <= 1.01
 
 
-def test_expected_distinct_fraction_matches_sampling(bench):
-    rng = bench.np.random.default_rng(0)
+def test_expected_distinct_fraction_matches_sampling():
+    rng = np.random.default_rng(0)
     drawn = [len(set(rng.integers(0, 2048, size=256))) / 256 for _ in range(2000)]
-    assert bench.expected_distinct_fraction(256, 2048) == pytest.approx(float(bench.np.mean(drawn)), abs=2e-3)
-    assert bench.expected_distinct_fraction(1024, bench.PREFILL_BATCHES * 1024) == pytest.approx(0.94, abs=0.01)
+    assert throughput.expected_distinct_fraction(256, 2048) == pytest.approx(float(np.mean(drawn)), abs=2e-3)
+    expected = throughput.expected_distinct_fraction(1024, throughput.PREFILL_BATCHES * 1024)
+    assert expected == pytest.approx(0.94, abs=0.01)
 
 
-def test_twin_q_heads_arm_differs_from_the_default_only_in_its_head_count(bench):
-    default, twin_heads = bench.policy_kwargs("SEMDICE", 16), bench.policy_kwargs(bench.TWIN_Q_HEADS, 16)
+def test_twin_q_heads_arm_differs_from_the_default_only_in_its_head_count():
+    default = throughput.policy_kwargs("SEMDICE", 16)
+    twin_heads = throughput.policy_kwargs(throughput.TWIN_Q_HEADS, 16)
     assert twin_heads == {**default, "n_critics": 2}
-    assert "state_net_arch" not in bench.policy_kwargs("SAC", 16)
+    assert "state_net_arch" not in throughput.policy_kwargs("SAC", 16)
 
 
-def test_a_cuda_device_without_cuda_is_refused_by_name(bench, capsys):
-    if bench.th.cuda.is_available():
+def test_a_cuda_device_without_cuda_is_refused_by_name(main, capsys):
+    if th.cuda.is_available():
         pytest.skip("this machine has CUDA")
     with pytest.raises(SystemExit):
-        bench.main(["--quick", "--device", "cuda"])
+        main(["--quick", "--device", "cuda"])
     assert "--device cuda" in capsys.readouterr().err
 
 
-def test_timing_the_update_steps_leaves_the_model_as_it_was(bench):
-    model = bench.build_filled("SEMDICE", obs_size=3, hidden=8, batch_size=16, seed=0, device="cpu")
+def test_timing_the_update_steps_leaves_the_model_as_it_was():
+    model = throughput.build_filled("SEMDICE", obs_size=3, hidden=8, batch_size=16, seed=0, device="cpu")
     totals: dict = {}
-    with bench.timed_update_steps(model, totals):
+    with throughput.timed_update_steps(model, totals):
         model.train(gradient_steps=2, batch_size=16)
-    assert set(totals) == {*bench.UPDATE_STEPS.values(), bench.OPTIMIZER_STEPS}
-    shadowed = [name for name in bench.UPDATE_STEPS if name in vars(model)]
+    assert set(totals) == {*throughput.UPDATE_STEPS.values(), throughput.OPTIMIZER_STEPS}
+    shadowed = [name for name in throughput.UPDATE_STEPS if name in vars(model)]
     shadowed += ["step" for optimizer in model._named_optimizers().values() if "step" in vars(optimizer)]
     assert shadowed == []
     counted = dict(totals)
@@ -80,18 +93,18 @@ def test_timing_the_update_steps_leaves_the_model_as_it_was(bench):
     assert totals == counted  # no longer counting
 
 
-def test_breakdown_alternates_sac_and_semdice_in_rounds(bench, monkeypatch):
+def test_breakdown_alternates_sac_and_semdice_in_rounds(monkeypatch):
     timed = []
-    updates_per_second = bench.updates_per_second
+    updates_per_second = throughput.updates_per_second
 
     def recording(model, batch_size, updates):
         timed.append((type(model).__name__, updates))
         return updates_per_second(model, batch_size, updates)
 
-    monkeypatch.setattr(bench, "updates_per_second", recording)
-    args = bench.argparse.Namespace(
+    monkeypatch.setattr(throughput, "updates_per_second", recording)
+    settings = ThroughputSettings(
         **{
-            **bench.QUICK,
+            **throughput.QUICK,
             "batch_sizes": [16],
             "curve_batch_obs_size": 3,
             "hidden": 8,
@@ -99,9 +112,9 @@ def test_breakdown_alternates_sac_and_semdice_in_rounds(bench, monkeypatch):
             "curve_updates": 2,
             "seed": 0,
             "device": "cpu",
-            "prefill_batches": bench.PREFILL_BATCHES,
+            "prefill_batches": throughput.PREFILL_BATCHES,
         }
     )
-    (row,) = bench.measure_breakdown(args)
+    (row,) = throughput.measure_breakdown(settings)
     assert timed == [("SAC", 2), ("SEMDICE", 2)] * 3
     assert row["updates"] == 6 and row["sac_ms_per_update"] > 0

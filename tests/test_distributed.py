@@ -6,6 +6,7 @@ import multiprocessing
 import os
 import pwd
 import re
+import runpy
 import shlex
 import shutil
 import signal
@@ -20,11 +21,11 @@ from pathlib import Path
 
 import optuna
 import pytest
-from script_modules import load_script
 from tqdm import tqdm
 
-from sb3_semdice.experiments import grid
+from sb3_semdice.experiments import finetuning, finetuning_runs, grid, pretraining
 from sb3_semdice.experiments.grid import GridRun, load_json, merge_json, relative_to, run_grid
+from sb3_semdice.experiments.pretraining import PretrainingSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 # PostgreSQL refuses to run as root (CI's user): the test server then runs as this one.
@@ -133,7 +134,7 @@ def test_two_workers_share_one_postgresql_study(postgres_url, tmp_path):
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
-        )  # fmt: skip
+        )
         for seed in (1, 2)
     ]
     outputs = [worker.communicate(timeout=240)[0] for worker in workers]
@@ -238,14 +239,18 @@ def test_grid_refuses_bad_workers_and_ray_it_lacks(tmp_path, monkeypatch):
     assert load_json(tmp_path / "runs.json")["square/2"]["square"] == 4
 
 
+def _command_main(name: str):
+    """:return: the ``main`` of the command ``scripts/<name>.py``, for the tests of the command on a grid"""
+    return runpy.run_path(str(ROOT / "scripts" / f"{name}.py"))["main"]
+
+
 def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
-    benchmark = load_script("benchmark_urlb")
-    run_one = benchmark.run_one
+    run_one = pretraining.run_one
 
     def run_one_recording_its_process(*args, **kwargs):
         return {**run_one(*args, **kwargs), "pid": os.getpid()}
 
-    monkeypatch.setattr(benchmark, "run_one", run_one_recording_its_process)
+    monkeypatch.setattr(pretraining, "run_one", run_one_recording_its_process)
     output, cache = tmp_path / "out.json", tmp_path / "runs.json"
     argv = [
         "--steps", "200", "--eval-points", "1", "--seeds", "0", "1", "--domains", "walker", "--methods", "apt",
@@ -253,55 +258,55 @@ def test_benchmark_grid_on_ray(local_ray, tmp_path, monkeypatch):
         "--apt-knn-k", "3", "--output", str(output), "--plot", str(tmp_path / "out.png"),
         "--cache", str(cache), "--no-progress", "--workers", "2",
     ]  # fmt: skip
-    benchmark.main(argv)
+    _command_main("benchmark_urlb")(argv)
 
     runs = load_json(cache)
-    args = benchmark.parse_args(argv)
-    config = {**benchmark.shared_config(args), "model": benchmark.method_config(args, "apt")}
-    expected = {benchmark.run_key("walker", "apt", seed, config) for seed in (0, 1)}
+    settings = PretrainingSettings(
+        steps=200, eval_points=1, n_states=100, net_arch=[16, 16], batch_size=16, learning_starts=100, apt_knn_k=3
+    )
+    config = {**pretraining.shared_config(settings), "model": pretraining.method_config(settings, "apt")}
+    expected = {pretraining.run_key("walker", "apt", seed, config) for seed in (0, 1)}
     # The keys a serial run makes, so that serial and Ray grids share caches.
     assert set(runs) == expected
     assert all(run["pid"] != os.getpid() for run in runs.values())
     result = json.loads(output.read_text())
     data = result["walker"]["apt"]
     assert set(result["walker"]) == {"apt"} and data["seeds"] == [0, 1] and data["steps"] == [0, 200]
-    by_seed = [runs[benchmark.run_key("walker", "apt", seed, config)]["entropy"] for seed in (0, 1)]
-    assert data["entropy"] == [list(values) for values in zip(*by_seed)]
+    by_seed = [runs[pretraining.run_key("walker", "apt", seed, config)]["entropy"] for seed in (0, 1)]
+    assert data["entropy"] == [list(values) for values in zip(*by_seed, strict=True)]
     assert by_seed[0][-1] != by_seed[1][-1]  # two seeds, two runs
     assert result["config"]["workers"] == 2
 
 
 def test_failed_benchmark_runs_are_named_and_the_rest_cached(tmp_path, monkeypatch):
-    benchmark = load_script("benchmark_urlb")
-    real_run_one = benchmark.run_one
+    real_run_one = pretraining.run_one
 
     def apt_crashes(domain, method, *args, **kwargs):
         if method == "apt":
             raise RuntimeError("APT crashed")
         return real_run_one(domain, method, *args, **kwargs)
 
-    monkeypatch.setattr(benchmark, "run_one", apt_crashes)
+    monkeypatch.setattr(pretraining, "run_one", apt_crashes)
     cache = tmp_path / "runs.json"
     argv = [
-        "--steps", "100", "--eval-points", "1", "--seeds", "0", "1", "--domains", "walker", "--methods", "random", "apt",
-        "--n-states", "50", "--output", str(tmp_path / "out.json"), "--plot", str(tmp_path / "out.png"),
-        "--cache", str(cache), "--no-progress",
+        "--steps", "100", "--eval-points", "1", "--seeds", "0", "1", "--domains", "walker",
+        "--methods", "random", "apt", "--n-states", "50", "--output", str(tmp_path / "out.json"),
+        "--plot", str(tmp_path / "out.png"), "--cache", str(cache), "--no-progress",
     ]  # fmt: skip
     with pytest.raises(SystemExit, match=r"2 run\(s\) failed: walker/apt/seed0, walker/apt/seed1"):
-        benchmark.main(argv)
+        _command_main("benchmark_urlb")(argv)
     assert sorted(key.rsplit("/", 1)[0] for key in load_json(cache)) == ["walker/random/seed0", "walker/random/seed1"]
     assert not (tmp_path / "out.json").exists()
 
 
 def test_finetune_study_grid_on_ray(local_ray, tmp_path):
-    study = load_script("finetune_study")
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
     argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
     argv += ["--eval-every", "200", "--eval-episodes", "walker=1", "--arms", "scratch", "plain", "--ablation-arms"]
     argv += ["--device", "cpu", "--out", str(tmp_path / "study.json")]
     argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache"), "--workers", "2"]
 
-    results = study.main(argv)
+    results = _command_main("finetune_study")(argv)
 
     (folder,) = (tmp_path / "cache").iterdir()
     # Pre-training ran first, on a worker; fine-tuning from it found its model.
@@ -310,19 +315,17 @@ def test_finetune_study_grid_on_ray(local_ray, tmp_path):
         "walker/stand/scratch/seed0",
         "walker/stand/plain/seed0",
     }
-    assert study.pretrained_path(folder, "walker", 0).exists()
+    assert finetuning.pretrained_path(folder, "walker", 0).exists()
     assert json.loads((tmp_path / "study.json").read_text()) == json.loads(json.dumps(results))
     assert {run["arm"] for run in results["runs"]} == {"scratch", "plain"}
     assert all(run["timesteps"] == [0, 200] for run in results["runs"])
 
 
 def test_study_fine_tuning_fails_with_its_pretraining_and_the_rest_is_cached(tmp_path, monkeypatch):
-    study = load_script("finetune_study")
-
     def pretraining_crashes(*args, **kwargs):
         raise RuntimeError("out of memory")
 
-    monkeypatch.setattr(study, "pretrain", pretraining_crashes)
+    monkeypatch.setattr(finetuning_runs, "pretrain", pretraining_crashes)
     argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrain-steps", "200"]
     argv += ["--finetune-steps", "200", "--net-width", "16", "--batch-size", "32", "--learning-starts", "100"]
     argv += ["--eval-every", "200", "--eval-episodes", "walker=1", "--arms", "scratch", "plain", "--ablation-arms"]
@@ -330,6 +333,6 @@ def test_study_fine_tuning_fails_with_its_pretraining_and_the_rest_is_cached(tmp
     argv += ["--figure", str(tmp_path / "study.png"), "--cache-dir", str(tmp_path / "cache")]
     failed = "2 run\\(s\\) failed: pre-training SEMDICE on walker, seed 0, plain hand-off on walker stand, seed 0"
     with pytest.raises(SystemExit, match=failed):
-        study.main(argv)
+        _command_main("finetune_study")(argv)
     (folder,) = (tmp_path / "cache").iterdir()
     assert set(load_json(folder / "runs.json")) == {"walker/stand/scratch/seed0"}

@@ -1,20 +1,27 @@
-"""The fine-tuning study (issue 12): IQM and stratified bootstrap, arms and flags, goal checks, one tiny run."""
+"""The fine-tuning study: IQM and stratified bootstrap, arms and flags, goal checks, one tiny run."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
-from script_modules import load_script
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.common.aggregate import interquartile_mean, iqm_with_interval, stratified_resamples
+from sb3_semdice.experiments import finetuning as study
+from sb3_semdice.experiments import finetuning_runs as runs
+from sb3_semdice.experiments.finetuning import FinetuneStudyConfig
+from sb3_semdice.experiments.finetuning_report import describe_checks, report_study
+from sb3_semdice.experiments.finetuning_results import check_goals, normalised_area, run_finetune_study
 from sb3_semdice.experiments.grid import load_json
 from sb3_semdice.finetune import WarmStart
 
-study = load_script("finetune_study")
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # The aggregates, against hand computations.
@@ -113,11 +120,11 @@ def test_each_ablation_arm_switches_one_element_of_the_default_warm_start():
 
 def test_a_cached_run_made_with_another_warm_start_is_redone():
     run = {"warm_start": study.recorded_warm_start("warm")}
-    assert study.is_done({"walker/stand/warm/seed0": run}, "walker", "stand", "warm", 0)
+    assert runs.is_done({"walker/stand/warm/seed0": run}, "walker", "stand", "warm", 0)
     stale = {"warm_start": {**run["warm_start"], "critic_warmup_steps": 7}}
-    assert not study.is_done({"walker/stand/warm/seed0": stale}, "walker", "stand", "warm", 0)
-    assert not study.is_done({}, "walker", "stand", "warm", 0)
-    assert study.is_done({"walker/stand/plain/seed0": {"warm_start": None}}, "walker", "stand", "plain", 0)
+    assert not runs.is_done({"walker/stand/warm/seed0": stale}, "walker", "stand", "warm", 0)
+    assert not runs.is_done({}, "walker", "stand", "warm", 0)
+    assert runs.is_done({"walker/stand/plain/seed0": {"warm_start": None}}, "walker", "stand", "plain", 0)
 
 
 def test_warm_start_flag_replaces_the_defaults_of_every_warm_arm_and_their_cache_entries():
@@ -128,8 +135,8 @@ def test_warm_start_flag_replaces_the_defaults_of_every_warm_arm_and_their_cache
     assert study.arm_warm_start("warm-anchor", base) == WarmStart(anchor=None, anchor_steps=20000, anchor_weight=2.0)
     assert study.arm_warm_start("plain", base) is None
     made_with_defaults = {"walker/walk/warm/seed100": {"warm_start": study.recorded_warm_start("warm")}}
-    assert not study.is_done(made_with_defaults, "walker", "walk", "warm", 100, base)
-    assert study.is_done(made_with_defaults, "walker", "walk", "warm", 100)
+    assert not runs.is_done(made_with_defaults, "walker", "walk", "warm", 100, base)
+    assert runs.is_done(made_with_defaults, "walker", "walk", "warm", 100)
 
 
 @pytest.mark.parametrize(
@@ -175,23 +182,24 @@ def test_eval_episodes_flag_refuses_bad_entries(items, message):
         (["--ablation-tasks", "walker/jump"], "'walker/jump' is not a domain/task id"),
     ],
 )
-def test_study_flags_refuse_bad_input(argv, message, capsys):
-    with pytest.raises(SystemExit):
-        study.parse_args(argv)
-    assert message in capsys.readouterr().err
+def test_study_flags_refuse_bad_input(argv, message):
+    script = ROOT / "scripts" / "finetune_study.py"
+    refused = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, check=False)
+    assert refused.returncode == 2
+    assert message in refused.stderr
 
 
 def test_blocks_share_runs_and_the_ablation_block_keeps_warm_as_its_reference():
-    main = ["--domains", "walker", "--tasks", "stand", "run", "--seeds", "0", "1"]
+    main = {"domains": ["walker"], "tasks": ["stand", "run"], "seeds": [0, 1]}
     # The ablations choose the defaults, so by default they run on a tuning seed.
-    assert study.parse_args(main).ablation_seeds == [100]
-    blocks = study.study_blocks(study.parse_args([*main, "--ablation-seeds", "0"]))
+    assert FinetuneStudyConfig(**main).ablation_seeds == [100]
+    blocks = study.study_blocks(FinetuneStudyConfig(**main, ablation_seeds=[0]))
     assert blocks["ablation"]["arms"] == ["warm", *study.ABLATION_ARMS]
     assert blocks["ablation"]["tasks"] == [("walker", "stand"), ("walker", "walk")]
     grid = study.grid_runs(blocks)
     # Main: 3 arms x 2 tasks x 2 seeds; ablation: 6 arms x 2 tasks, less warm on walker stand seed 0 (in both).
     assert len(grid) == len(set(grid)) == 12 + 12 - 1
-    assert "ablation" not in study.study_blocks(study.parse_args(["--ablation-arms"]))
+    assert "ablation" not in study.study_blocks(FinetuneStudyConfig(ablation_arms=[]))
 
 
 # The goal checks, on a hand-made main block.
@@ -206,7 +214,7 @@ def _row(task, warm_curve, scratch_final):
 def test_normalised_area_averages_the_returns_after_step_0_over_each_runs_step_0_return():
     stand = np.array([[200.0, 180.0, 220.0], [100.0, 100.0, 100.0]])  # 0.9, 1.1; 1, 1
     walk = np.array([[50.0, 25.0, 50.0]])  # 0.5, 1
-    assert study.normalised_area([stand, walk]) == pytest.approx((0.9 + 1.1 + 1 + 1 + 0.5 + 1) / 6)
+    assert normalised_area([stand, walk]) == pytest.approx((0.9 + 1.1 + 1 + 1 + 0.5 + 1) / 6)
 
 
 def test_goal_checks_count_the_tasks_run_and_compare_the_intervals():
@@ -222,22 +230,22 @@ def test_goal_checks_count_the_tasks_run_and_compare_the_intervals():
             "scratch": {"final": {"iqm": 80.0, "ci": [70.0, 89.0]}},
         },
     }
-    checks = study.check_goals(main)
+    checks = check_goals(main)
     dip = checks["no_forgetting_dip"]
     assert (dip["passed"], dip["of"], dip["met"]) == (1, 2, False)
     assert dip["tasks"]["walker/walk"] == {"worst_ratio": pytest.approx(0.8), "at_step": 1000, "passed": False}
     pays = checks["it_pays"]
     assert (pays["passed"], pays["of"], pays["required"], pays["met"]) == (1, 3, 3, False)
     assert checks["iqm_above_scratch"]["met"]
-    text = study.describe_checks(checks)
+    text = describe_checks(checks)
     assert "1 of 2 tasks [missed]; worst ratio walker/stand 0.95 at step 1000, walker/walk 0.80 at step 1000" in text
     assert "1 of 3 tasks (goal: 6 of 8, here 3 of 3) [missed]; not on walker/walk, quadruped/run" in text
     assert "warm 100.0 [90.0, 110.0] vs scratch 80.0 [70.0, 89.0] [met]" in text
 
     main["aggregate"]["scratch"]["final"]["ci"][1] = 95.0  # the intervals overlap
-    assert not study.check_goals(main)["iqm_above_scratch"]["met"]
+    assert not check_goals(main)["iqm_above_scratch"]["met"]
     main["arms"] = ["warm"]
-    assert study.check_goals(main)["it_pays"] is None and study.check_goals(main)["no_forgetting_dip"] is not None
+    assert check_goals(main)["it_pays"] is None and check_goals(main)["no_forgetting_dip"] is not None
 
 
 # One real, tiny study.
@@ -257,32 +265,29 @@ def pretrained_dir(tmp_path_factory):
     return folder
 
 
-def _argv(tmp_path, pretrained_dir):
-    argv = ["--domains", "walker", "--tasks", "stand", "--seeds", "0", "--pretrained-dir", str(pretrained_dir)]
-    argv += ["--pretrain-steps", str(PRETRAIN_STEPS), "--finetune-steps", "300", "--eval-every", "150"]
-    argv += ["--learning-starts", "100", "--eval-episodes", "walker=1", "--net-width", str(WIDTH), "--batch-size", "32"]
-    argv += [
-        "--ablation-arms",
-        "warm-anchor",
-        "--ablation-tasks",
-        "walker/stand",
-        "--ablation-seeds",
-        "0",
-        "--device",
-        "cpu",
-    ]
-    argv += ["--out", str(tmp_path / "study.json"), "--figure", str(tmp_path / "study.png")]
-    return argv + ["--cache-dir", str(tmp_path / "cache")]
+def _config(tmp_path, pretrained_dir, **changes):
+    settings = {"domains": ["walker"], "tasks": ["stand"], "seeds": [0], "pretrained_dir": pretrained_dir}
+    settings.update(pretrain_steps=PRETRAIN_STEPS, finetune_steps=300, eval_every=150, learning_starts=100)
+    settings.update(eval_episodes=study.parse_eval_episodes(["walker=1"]), net_width=WIDTH, batch_size=32)
+    settings.update(ablation_arms=["warm-anchor"], ablation_tasks=[("walker", "stand")], ablation_seeds=[0])
+    settings.update(device="cpu", cache_dir=tmp_path / "cache")
+    return FinetuneStudyConfig(**{**settings, **changes})
+
+
+def _study(config, tmp_path):
+    results = run_finetune_study(config, ROOT)
+    report_study(results, tmp_path / "study.json", tmp_path / "study.png")
+    return results
 
 
 def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monkeypatch, capsys):
-    argv = _argv(tmp_path, pretrained_dir)
+    config = _config(tmp_path, pretrained_dir)
 
     def no_pretraining(*args, **kwargs):
         raise AssertionError("the study pre-trained although --pretrained-dir holds the model")
 
-    monkeypatch.setattr(study, "pretrain", no_pretraining)
-    results = study.main(argv)
+    monkeypatch.setattr(runs, "pretrain", no_pretraining)
+    results = _study(config, tmp_path)
 
     written = json.loads((tmp_path / "study.json").read_text())
     assert written == json.loads(json.dumps(results))
@@ -314,8 +319,8 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
     def no_training(*args, **kwargs):
         raise AssertionError("a cached run was redone")
 
-    monkeypatch.setattr(study, "finetune", no_training)
-    assert study.main(argv)["runs"] == results["runs"]
+    monkeypatch.setattr(runs, "finetune", no_training)
+    assert _study(config, tmp_path)["runs"] == results["runs"]
     (folder,) = (tmp_path / "cache").iterdir()
     assert len(load_json(folder / "runs.json")) == 4
 
@@ -323,14 +328,14 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (["--pretrain-steps", "100"], f"pass --pretrain-steps {PRETRAIN_STEPS}"),
-        (["--net-width", "16"], "hidden layers [32, 32], not --net-width 16's [16, 16]"),
-        (["--seeds", "1", "--ablation-arms"], "has no walker_semdice_seed1.zip"),
+        ({"pretrain_steps": 100}, f"pass --pretrain-steps {PRETRAIN_STEPS}"),
+        ({"net_width": 16}, "hidden layers [32, 32], not --net-width 16's [16, 16]"),
+        ({"seeds": [1], "ablation_arms": []}, "has no walker_semdice_seed1.zip"),
     ],
 )
 def test_study_checks_the_models_of_the_pretraining_benchmark(tmp_path, pretrained_dir, change, message):
     with pytest.raises(SystemExit, match=message.replace("[", r"\[").replace("]", r"\]")):
-        study.main([*_argv(tmp_path, pretrained_dir), *change])
+        _study(_config(tmp_path, pretrained_dir, **change), tmp_path)
 
 
 def test_a_model_with_semdices_default_networks_is_adopted(tmp_path):
@@ -338,8 +343,8 @@ def test_a_model_with_semdices_default_networks_is_adopted(tmp_path):
     models = tmp_path / "models"
     models.mkdir()
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=0).save(models / "walker_semdice_seed0.zip")
-    args = study.parse_args(["--domains", "walker", "--pretrained-dir", str(models), "--pretrain-steps", "0"])
-    study.adopt_pretrained(args, tmp_path / "cache", [("walker", 0)])
+    config = FinetuneStudyConfig(domains=["walker"], pretrained_dir=models, pretrain_steps=0)
+    runs.adopt_pretrained(config, tmp_path / "cache", [("walker", 0)])
     assert study.pretrained_path(tmp_path / "cache", "walker", 0).exists()
 
 
@@ -350,22 +355,22 @@ def test_a_re_made_model_or_a_changed_default_gets_runs_of_its_own(tmp_path, mon
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=0).save(model_path)
 
     def adopting_from(folder):
-        return study.parse_args(["--domains", "walker", "--pretrained-dir", str(folder), "--pretrain-steps", "0"])
+        return FinetuneStudyConfig(domains=["walker"], pretrained_dir=folder, pretrain_steps=0)
 
     adopting = adopting_from(models)
-    before = study.run_settings(adopting, [("walker", 0)])
+    before = runs.run_settings(adopting, [("walker", 0)])
     assert set(before["pretrained_models"]) == {"walker_seed0"}
     # The same models in another folder keep their runs.
     models.rename(tmp_path / "moved")
-    assert study.run_settings(adopting_from(tmp_path / "moved"), [("walker", 0)]) == before
+    assert runs.run_settings(adopting_from(tmp_path / "moved"), [("walker", 0)]) == before
     (tmp_path / "moved").rename(models)
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=1).save(model_path)
-    assert study.run_settings(adopting, [("walker", 0)])["pretrained_models"] != before["pretrained_models"]
-    with pytest.raises(SystemExit, match="has no walker_semdice_seed1.zip"):
-        study.run_settings(adopting, [("walker", 1)])
+    assert runs.run_settings(adopting, [("walker", 0)])["pretrained_models"] != before["pretrained_models"]
+    with pytest.raises(SystemExit, match=r"has no walker_semdice_seed1\.zip"):
+        runs.run_settings(adopting, [("walker", 1)])
 
-    pretraining = study.parse_args(["--domains", "walker"])
-    defaults = study.run_settings(pretraining, [("walker", 0)])["semdice_defaults"]
+    pretraining = FinetuneStudyConfig(domains=["walker"])
+    defaults = runs.run_settings(pretraining, [("walker", 0)])["semdice_defaults"]
     assert defaults["SEMDICEPolicy"]["n_critics"] == 1
-    monkeypatch.setattr(study, "semdice_defaults", lambda: {**defaults, "SEMDICE": {"knn_k": 99}})
-    assert study.run_settings(pretraining, [("walker", 0)])["semdice_defaults"] != defaults
+    monkeypatch.setattr(runs, "semdice_defaults", lambda: {**defaults, "SEMDICE": {"knn_k": 99}})
+    assert runs.run_settings(pretraining, [("walker", 0)])["semdice_defaults"] != defaults

@@ -5,8 +5,8 @@ import json
 
 import numpy as np
 import pytest
-from script_modules import load_script
 
+from sb3_semdice.experiments.tabular import LABELS, TabularStudyConfig, run_study, write_study
 from sb3_semdice.tabular import (
     PolicyMixture,
     TabularMDP,
@@ -242,7 +242,7 @@ def test_normalisation_is_implied_at_the_dual_optimum(f):
     np.testing.assert_allclose(state_action_occupancy(mdp, policy), info["occupancy"], atol=1e-8)
 
 
-@pytest.mark.parametrize("seed", SEEDS + (3, 4))
+@pytest.mark.parametrize("seed", (*SEEDS, 3, 4))
 def test_small_alpha_semdice_closes_the_entropy_gap(seed):
     mdp, data = _random_setting(seed)
     uniform_entropy = entropy(state_occupancy(mdp, uniform_policy(NUM_STATES, NUM_ACTIONS)))
@@ -401,22 +401,20 @@ def test_policy_mixture_occupancy_is_the_weighted_mixture():
     rng = np.random.default_rng(0)
     policies = rng.dirichlet(np.ones(NUM_ACTIONS), size=(3, NUM_STATES))
     weights = np.array([0.2, 0.3, 0.5])
-    expected = sum(w * state_occupancy(mdp, policy) for w, policy in zip(weights, policies))
+    expected = sum(w * state_occupancy(mdp, policy) for w, policy in zip(weights, policies, strict=True))
     np.testing.assert_allclose(PolicyMixture(policies, weights).state_occupancy(mdp), expected, atol=1e-14)
 
 
-# --------------------------------------------------------------------------- the study script
+# --------------------------------------------------------------------------- the study
 
 
 def test_tabular_study_runs_end_to_end(tmp_path):
-    study = load_script("tabular_study")
-    results = study.main(
-        ["--seeds", "2", "--trajectories", "6", "--checkpoints", "3", "--states", "8", "--out-dir", str(tmp_path)]
-    )
+    results = run_study(TabularStudyConfig(seeds=2, trajectories=6, checkpoints=3, states=8))
+    write_study(results, tmp_path)
     saved = json.loads((tmp_path / "tabular_study.json").read_text())
     assert (tmp_path / "tabular_study.png").stat().st_size > 10_000
     assert saved["checkpoints"] == [1, 2, 6] == results["checkpoints"]
-    assert set(saved["curves"]) == set(study.LABELS)
+    assert set(saved["curves"]) == set(LABELS)
     for method, curves in saved["curves"].items():
         curves = np.array(curves)
         assert curves.shape == (2, 3), method

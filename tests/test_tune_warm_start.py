@@ -1,19 +1,21 @@
-"""scripts/tune_warm_start.py: the score on hand-made curves, the seed guard, and one tiny real tuning."""
+"""The warm start's tuning: the score on hand-made curves, the seed guard, and one tiny real tuning."""
 
+import argparse
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
-from script_modules import load_script
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.experiments import finetuning_tuning as tune
+from sb3_semdice.experiments.finetuning import add_budget_arguments, budget_from_flags
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def tune():
-    return load_script("tune_warm_start")
-
-
-def test_score_is_the_area_under_the_curve_normalised_by_the_step0_return(tune):
+def test_score_is_the_area_under_the_curve_normalised_by_the_step0_return():
     runs = [
         {"task": "stand", "returns": [200.0, 180.0, 220.0]},  # 0.9, 1.1
         {"task": "walk", "returns": [100.0, 50.0, 100.0]},  # 0.5, 1.0
@@ -23,19 +25,23 @@ def test_score_is_the_area_under_the_curve_normalised_by_the_step0_return(tune):
     assert tune.score(curves) == pytest.approx({"score": 0.875, "worst": 0.5, "final": 1.05})
 
 
-def test_every_variant_states_the_fields_it_tunes(tune):
+def test_every_variant_states_the_fields_it_tunes():
     # A variant's runs must not change meaning when WarmStart's defaults change.
     assert all(set(tune.BASE) <= set(variant) for variant in tune.VARIANTS.values())
     assert len({json.dumps(variant, sort_keys=True) for variant in tune.VARIANTS.values()}) == len(tune.VARIANTS)
 
 
-def test_the_reported_seeds_are_refused(tune, capsys):
-    with pytest.raises(SystemExit):
-        tune.parse_args(["--seeds", "100", "2", "--pretrained-dir", "models"])
-    assert "seeds [2] are the fine-tuning study's reported seeds" in capsys.readouterr().err
+def test_the_reported_seeds_are_refused():
+    with pytest.raises(ValueError, match=r"seeds \[2\] are the fine-tuning study's reported seeds"):
+        tune.check_tuning_seeds([100, 2])
+    script = ROOT / "scripts" / "tune_warm_start.py"
+    argv = ["--seeds", "100", "2", "--pretrained-dir", "models"]
+    refused = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, check=False)
+    assert refused.returncode == 2
+    assert "seeds [2] are the fine-tuning study's reported seeds" in refused.stderr
 
 
-def test_a_tiny_tuning_runs_each_variant_through_the_study_and_chooses_the_best(tmp_path, tune):
+def test_a_tiny_tuning_runs_each_variant_through_the_study_and_chooses_the_best(tmp_path):
     models = tmp_path / "models"
     models.mkdir()
     model = SEMDICE(
@@ -54,16 +60,13 @@ def test_a_tiny_tuning_runs_each_variant_through_the_study_and_chooses_the_best(
         "50",
     ]
     study_args += ["--eval-episodes", "walker=1", "--net-width", "16", "--batch-size", "16", "--device", "cpu"]
-    argv = ["--pretrained-dir", str(models), "--variants", "base", "anchor20k", "--cache-dir", str(tmp_path / "cache")]
-    argv += [
-        "--output",
-        str(tmp_path / "tuning.json"),
-        "--plot",
-        str(tmp_path / "tuning.png"),
-        "--study-args",
-        *study_args,
-    ]
-    result = tune.main(argv)
+    budget_flags = argparse.ArgumentParser()
+    add_budget_arguments(budget_flags)
+    budget = budget_from_flags(budget_flags.parse_args(study_args))
+    cache = tmp_path / "cache"
+    configs = {name: tune.variant_config(name, [100], models, cache, 1, budget) for name in ("base", "anchor20k")}
+    output, figure = tmp_path / "tuning.json", tmp_path / "tuning.png"
+    result = tune.tune_warm_start(configs, [100], study_args, cache, output, figure, ROOT)
 
     assert json.loads((tmp_path / "tuning.json").read_text()) == json.loads(json.dumps(result))
     assert (tmp_path / "tuning.png").stat().st_size > 0

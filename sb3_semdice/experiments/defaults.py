@@ -1,4 +1,7 @@
-"""The class defaults that every cached run's configuration holds, so that a cache is not reused once a default changes."""
+"""
+The class defaults that every cached run's configuration holds, so that a cache is not reused once a default
+changes.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +15,7 @@ from sb3_semdice.semdice.semdice import SEMDICE
 EVAL_SEED_OFFSET = 10_000
 
 
-def class_defaults(cls: type) -> dict[str, Any]:
+def class_defaults(cls: type[Any]) -> dict[str, Any]:
     """:return: the keyword defaults of ``cls``'s constructor, JSON-able (a class by its name)"""
     return {
         name: parameter.default

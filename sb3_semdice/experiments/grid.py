@@ -124,7 +124,8 @@ def check_backend(workers: int, ray_address: str | None) -> bool:
     distributed = workers > 1 or ray_address is not None
     if distributed and not ray_available():
         raise ValueError(
-            "more than one worker, or a ray_address, needs Ray: pip install 'sb3-semdice[distributed]' (or use one worker)."
+            "more than one worker, or a ray_address, needs Ray: pip install 'sb3-semdice[distributed]' "
+            "(or use one worker)."
         )
     return distributed
 
@@ -216,3 +217,15 @@ def failure_message(failed: Sequence[GridRun]) -> str:
     """:return: the error a script exits with when runs of its grid failed"""
     names = ", ".join(run.name for run in failed)
     return f"error: {len(failed)} run(s) failed: {names}. The others are cached; run again to retry these."
+
+
+class GridFailure(RuntimeError):
+    """
+    Runs of a grid failed every attempt: what a function that runs a grid for its caller raises.
+
+    :param failed: the runs that failed; the message names them (:func:`failure_message`)
+    """
+
+    def __init__(self, failed: Sequence[GridRun]) -> None:
+        super().__init__(failure_message(failed))
+        self.failed = list(failed)

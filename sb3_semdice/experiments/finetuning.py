@@ -1,0 +1,290 @@
+"""
+The fine-tuning study's arms, configuration and run keys: SAC fine-tuned from a reward-free SEMDICE pre-training
+(warm start or not) versus SAC from scratch.
+
+For each domain and seed, SEMDICE is pre-trained on ``urlb/<domain>-pretrain-v0`` (rewards hidden) for
+``pretrain_steps``, or the model that ``scripts/benchmark_urlb.py --save-models`` saved is adopted
+(``pretrained_dir``). Then SAC is trained on each task for ``finetune_steps`` in each arm, with the same networks,
+hyperparameters, seed and budget:
+
+* ``scratch``: SAC from scratch;
+* ``plain``: the plain hand-off (``make_finetune_model(..., warm_start=False)``: SEMDICE's actor, SB3's warm-up);
+* ``warm``: the warm start with ``WarmStart``'s defaults;
+* the ablations ``warm-<element>``: the warm start with one element switched off, and ``warm+lr-ramp`` with the
+  (by default off) actor learning-rate ramp switched on.
+
+The main block runs ``arms`` on ``tasks`` x ``seeds``; the ablation block runs ``ablation_arms`` beside ``warm``, their
+reference, on ``ablation_tasks`` x ``ablation_seeds``: one grid of runs. The deterministic policy is evaluated before
+the first step and every ``eval_every`` steps, over ``eval_episodes`` episodes (per domain: quadruped needs more).
+
+The runs themselves and their cache are in :mod:`sb3_semdice.experiments.finetuning_runs`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sb3_semdice.envs import DOMAINS, TASKS
+from sb3_semdice.experiments.grid import check_backend
+from sb3_semdice.finetune import WarmStart
+
+SCRATCH = "scratch"
+# The arms fine-tuned from SEMDICE: the WarmStart fields that differ from its defaults, or None for the plain hand-off.
+HANDOFF_ARMS: dict[str, dict[str, Any] | None] = {
+    "plain": None,
+    "warm": {},
+    "warm-policy-warmup": {"policy_warmup": False},
+    "warm-critic-warmup": {"critic_warmup_steps": 0},
+    "warm-match-exploration": {"match_exploration": False},
+    "warm-anchor": {"anchor": None},
+    "warm+lr-ramp": {"actor_lr_ramp_steps": 2000},
+}
+ARMS = (SCRATCH, *HANDOFF_ARMS)
+WARM = "warm"
+ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
+# Episodes per evaluation: quadruped's returns follow the start states with 3, so it gets more.
+EVAL_EPISODES = {"walker": 5, "quadruped": 10}
+# The settings a run's result depends on; the others only choose which runs to do, or where to write.
+RUN_SETTINGS = (
+    "pretrain_steps",
+    "finetune_steps",
+    "net_width",
+    "batch_size",
+    "learning_starts",
+    "eval_every",
+    "eval_episodes",
+)
+
+
+@dataclass(frozen=True)
+class FinetuneStudyConfig:
+    """
+    The fine-tuning study's configuration.
+
+    :param domains: the main block's domains
+    :param tasks: the main block's task names (``None``: every task of each domain)
+    :param seeds: the main block's seeds
+    :param arms: the main block's arms, of ``ARMS``
+    :param ablation_arms: the arms run beside ``warm`` in the ablation block (none: no ablation block)
+    :param ablation_tasks: the ablation block's (domain, task) pairs
+    :param ablation_seeds: the ablation block's seeds: by default a tuning seed, not one of the reported ``seeds``, as
+        the ablations choose ``WarmStart``'s defaults
+    :param warm_start: ``WarmStart`` fields that replace its defaults in every warm arm
+    :param pretrain_steps: SEMDICE env steps per domain and seed
+    :param pretrained_dir: a folder of SEMDICE models (``scripts/benchmark_urlb.py --save-models``) to fine-tune
+        instead of pre-training
+    :param finetune_steps: SAC env steps per task and seed
+    :param net_width: width of the two hidden layers of every network
+    :param batch_size: the batch size of every method
+    :param learning_starts: warm-up steps before a run's updates
+    :param eval_every: env steps between evaluations (and one at 0); divides ``finetune_steps``
+    :param eval_episodes: episodes per evaluation, per domain
+    :param device: torch device
+    :param cache_dir: where the models and finished runs are cached
+    :param workers: runs at a time, on a local Ray (1: serially, no Ray)
+    :param ray_address: run on this Ray cluster instead (e.g. ``"auto"``)
+    :raises ValueError: for an ``eval_every`` that does not divide ``finetune_steps``, a domain without
+        ``eval_episodes``, or workers that cannot run
+    """
+
+    domains: list[str] = field(default_factory=lambda: ["walker", "quadruped"])
+    tasks: list[str] | None = None
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    arms: list[str] = field(default_factory=lambda: [SCRATCH, "plain", WARM])
+    ablation_arms: list[str] = field(default_factory=lambda: list(ABLATION_ARMS))
+    ablation_tasks: list[tuple[str, str]] = field(default_factory=lambda: [("walker", "stand"), ("walker", "walk")])
+    ablation_seeds: list[int] = field(default_factory=lambda: [100])
+    warm_start: dict[str, Any] = field(default_factory=dict)
+    pretrain_steps: int = 50_000
+    pretrained_dir: Path | None = None
+    finetune_steps: int = 8000
+    net_width: int = 256
+    batch_size: int = 256
+    learning_starts: int = 1000
+    eval_every: int = 1000
+    eval_episodes: dict[str, int] = field(default_factory=lambda: dict(EVAL_EPISODES))
+    device: str = "auto"
+    cache_dir: Path = Path("logs/finetune_study")
+    workers: int = 1
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.eval_every <= self.finetune_steps or self.finetune_steps % self.eval_every:
+            raise ValueError(
+                "--eval-every must divide --finetune-steps, so that the last evaluation is the final return"
+            )
+        check_backend(self.workers, self.ray_address)
+        ablation_domains = {domain for domain, _ in self.ablation_tasks} if self.ablation_arms else set()
+        missing = sorted((set(self.domains) | ablation_domains) - set(self.eval_episodes))
+        if missing:
+            raise ValueError(f"--eval-episodes has no entry for {', '.join(missing)}: add e.g. {missing[0]}=10")
+
+
+def add_budget_arguments(parser: argparse.ArgumentParser) -> None:
+    """
+    Add the flags of the study's budget (the settings a run's result depends on, and the device) to ``parser``,
+    with the defaults of :class:`FinetuneStudyConfig`; :func:`budget_from_flags` reads them back.
+    """
+    defaults = FinetuneStudyConfig()
+    add = parser.add_argument
+    add("--pretrain-steps", type=int, default=defaults.pretrain_steps, help="SEMDICE env steps per domain and seed")
+    add("--finetune-steps", type=int, default=defaults.finetune_steps, help="SAC env steps per task and seed")
+    add("--net-width", type=int, default=defaults.net_width, help="width of the two hidden layers of every network")
+    add("--batch-size", type=int, default=defaults.batch_size)
+    add("--learning-starts", type=int, default=defaults.learning_starts, help="warm-up steps before a run's updates")
+    add("--eval-every", type=int, default=defaults.eval_every, help="env steps between evaluations (and one at 0)")
+    episodes = " ".join(f"{domain}={count}" for domain, count in EVAL_EPISODES.items())
+    add(
+        "--eval-episodes", nargs="+", default=[], metavar="DOMAIN=N",
+        help=f"episodes per evaluation, per domain (default: {episodes})",
+    )  # fmt: skip
+    add("--device", default=defaults.device, help="torch device")
+
+
+def budget_from_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """
+    :param args: parsed flags of :func:`add_budget_arguments`
+    :return: the :class:`FinetuneStudyConfig` fields they give
+    :raises ValueError: for a bad ``--eval-episodes`` entry
+    """
+    fields = ("pretrain_steps", "finetune_steps", "net_width", "batch_size", "learning_starts", "eval_every", "device")
+    return {**{name: getattr(args, name) for name in fields}, "eval_episodes": parse_eval_episodes(args.eval_episodes)}
+
+
+def arm_label(arm: str) -> str:
+    """:return: what the table, the figure and the progress bar call an arm"""
+    if arm == SCRATCH:
+        return "SAC from scratch"
+    if arm == "plain":
+        return "plain hand-off"
+    if arm == WARM:
+        return "warm start"
+    element = arm[len(WARM) + 1 :].replace("-", " ")
+    return f"warm start without {element}" if arm.startswith(f"{WARM}-") else f"warm start with {element}"
+
+
+def arm_warm_start(arm: str, base: dict[str, Any] | None = None) -> WarmStart | None:
+    """
+    :param base: ``WarmStart`` fields that replace its defaults in every warm arm (``--warm-start``)
+    :return: the arm's warm start; ``None`` for SAC from scratch and the plain hand-off
+    """
+    overrides = HANDOFF_ARMS.get(arm)
+    return None if overrides is None else WarmStart(**{**(base or {}), **overrides})
+
+
+def recorded_warm_start(arm: str, base: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """:return: the arm's warm start as its runs record it (``None``: none), which tells stale cached runs apart"""
+    warm_start = arm_warm_start(arm, base)
+    return None if warm_start is None else asdict(warm_start)
+
+
+def parse_warm_start(text: str) -> dict[str, Any]:
+    """
+    :param text: a JSON object of ``WarmStart`` fields, e.g. ``'{"anchor_steps": 20000}'``
+    :return: the fields, checked by building a ``WarmStart`` from them
+    :raises ValueError: for text that is not a JSON object, an unknown field or a bad value
+    """
+    try:
+        fields = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--warm-start is not JSON ({error}): pass e.g. '{{\"anchor_steps\": 20000}}'.") from None
+    if not isinstance(fields, dict):
+        raise ValueError(f"--warm-start must be a JSON object of WarmStart fields, not {text!r}.")
+    known = set(WarmStart.__dataclass_fields__)
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise ValueError(f"--warm-start has unknown fields {unknown}: WarmStart's are {', '.join(sorted(known))}.")
+    WarmStart(**fields)
+    return fields
+
+
+def parse_eval_episodes(items: list[str]) -> dict[str, int]:
+    """
+    :param items: ``domain=episodes`` entries, e.g. ``["walker=5", "quadruped=10"]``
+    :return: the episodes per evaluation of each domain: ``EVAL_EPISODES`` updated with the entries
+    :raises ValueError: for an entry that is not ``domain=N`` with a known domain and an int N >= 1, or a domain twice
+    """
+    given: dict[str, int] = {}
+    for item in items:
+        domain, separator, count = item.partition("=")
+        if not separator or domain not in DOMAINS:
+            domains = ", ".join(DOMAINS)
+            raise ValueError(f"{item!r} is not domain=episodes with a domain of {domains}: pass e.g. walker=5.")
+        if not count.isdigit() or int(count) < 1:
+            raise ValueError(f"{item!r}: the episodes must be an int >= 1, e.g. {domain}=5.")
+        if domain in given:
+            raise ValueError(f"{domain} is given twice ({domain}={given[domain]} and {item}): keep one.")
+        given[domain] = int(count)
+    return {**EVAL_EPISODES, **given}
+
+
+def parse_task_id(task_id: str) -> tuple[str, str]:
+    """
+    :param task_id: ``domain/task``, e.g. ``walker/stand``
+    :return: the (domain, task) pair
+    :raises ValueError: for an unknown domain or task
+    """
+    domain, _, task = task_id.partition("/")
+    if task not in TASKS.get(domain, ()):
+        valid = " ".join(f"{d}/{t}" for d in DOMAINS for t in TASKS[d])
+        raise ValueError(f"{task_id!r} is not a domain/task id; valid ones: {valid}")
+    return domain, task
+
+
+def run_key(domain: str, task: str, arm: str, seed: int) -> str:
+    """:return: the cache key of one fine-tuning run"""
+    return f"{domain}/{task}/{arm}/seed{seed}"
+
+
+def pretrain_key(domain: str, seed: int) -> str:
+    """:return: the cache key of one pre-training run"""
+    return f"{domain}/pretrain/seed{seed}"
+
+
+def pretrained_path(folder: Path, domain: str, seed: int) -> Path:
+    """:return: where the domain's SEMDICE model pre-trained with this seed is cached"""
+    return folder / "pretrained" / f"{domain}_seed{seed}.zip"
+
+
+def study_tasks(config: FinetuneStudyConfig) -> list[tuple[str, str]]:
+    """:return: the (domain, task) pairs of the main block, in ``TASKS`` order"""
+    pairs = [
+        (domain, task)
+        for domain in config.domains
+        for task in TASKS[domain]
+        if not config.tasks or task in config.tasks
+    ]
+    unknown = set(config.tasks or ()) - {task for _, task in pairs}
+    if unknown:
+        valid = ", ".join(f"{domain}: {' '.join(TASKS[domain])}" for domain in config.domains)
+        raise SystemExit(f"error: unknown tasks {sorted(unknown)} for domains {config.domains}; valid tasks: {valid}")
+    return pairs
+
+
+def study_blocks(config: FinetuneStudyConfig) -> dict[str, dict[str, Any]]:
+    """
+    :return: the blocks of the grid, each its ``arms``, ``tasks`` ((domain, task) pairs) and ``seeds``: ``main``
+        (``arms`` on ``tasks`` x ``seeds``) and, with ablation arms, ``ablation`` (those and ``warm``, their
+        reference, on ``ablation_tasks`` x ``ablation_seeds``)
+    """
+    blocks = {"main": {"arms": list(config.arms), "tasks": study_tasks(config), "seeds": list(config.seeds)}}
+    if config.ablation_arms:
+        arms = list(dict.fromkeys([WARM, *config.ablation_arms]))
+        blocks["ablation"] = {"arms": arms, "tasks": list(config.ablation_tasks), "seeds": list(config.ablation_seeds)}
+    return blocks
+
+
+def grid_runs(blocks: dict[str, dict[str, Any]]) -> list[tuple[str, str, str, int]]:
+    """:return: every (domain, task, arm, seed) of the blocks, once each, in block order"""
+    runs = (
+        (domain, task, arm, seed)
+        for block in blocks.values()
+        for domain, task in block["tasks"]
+        for seed in block["seeds"]
+        for arm in block["arms"]
+    )
+    return list(dict.fromkeys(runs))

@@ -1,0 +1,283 @@
+"""
+The fine-tuning study's runs (:mod:`sb3_semdice.experiments.finetuning`): SEMDICE's pre-training or the adoption of
+its saved models, and the fine-tuning runs of every arm, on the grid runner.
+
+Finished runs are cached in ``<cache_dir>/<fingerprint>/`` (the pre-trained zips and ``runs.json``), where the
+fingerprint hashes the settings that a run's result depends on (:func:`run_settings`): a re-run skips them, so an
+interrupted study resumes, and more seeds, tasks or arms add to the same cache. A warm-start run records its
+``WarmStart``; when ``WarmStart``'s defaults change, the runs made with the old ones are redone. Every run is a task
+of :mod:`sb3_semdice.experiments.grid`: serial with one worker, on a local Ray with more, on a Ray cluster with a
+``ray_address`` (whose nodes must share the cache folder: fine-tuning reads the pre-trained zips).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import load_from_zip_file
+from tqdm import tqdm
+
+from sb3_semdice import SEMDICE
+from sb3_semdice.envs import urlb_env_id
+from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
+from sb3_semdice.experiments.finetuning import (
+    RUN_SETTINGS,
+    SCRATCH,
+    FinetuneStudyConfig,
+    arm_label,
+    arm_warm_start,
+    pretrain_key,
+    pretrained_path,
+    recorded_warm_start,
+    run_key,
+)
+from sb3_semdice.experiments.grid import GridRun, failure_message, load_json, run_grid
+from sb3_semdice.finetune import make_finetune_model
+from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
+
+
+class ProgressCallback(BaseCallback):
+    """
+    Advance the study-wide progress bar by the env steps of each ``learn()`` call.
+
+    :param progress: the study's progress bar, counting env steps
+    """
+
+    def __init__(self, progress: tqdm) -> None:
+        super().__init__()
+        self.progress = progress
+
+    def _on_step(self) -> bool:
+        self.progress.update(self.training_env.num_envs)
+        return True
+
+
+def common_kwargs(config: FinetuneStudyConfig, steps: int, seed: int) -> dict[str, Any]:
+    """The algorithm arguments that pre-training, fine-tuning and the scratch baseline share."""
+    return {
+        "batch_size": config.batch_size,
+        "learning_starts": config.learning_starts,
+        # A buffer for the whole run, and no larger, so that no memory goes unused.
+        "buffer_size": min(steps, 1_000_000),
+        "seed": seed,
+        "device": config.device,
+    }
+
+
+def network_kwargs(config: FinetuneStudyConfig) -> dict[str, Any]:
+    """The actor and critic of every method; SEMDICE's nu and mu get the same hidden layers."""
+    return {"net_arch": [config.net_width, config.net_width]}
+
+
+def pretrain(domain: str, seed: int, config: FinetuneStudyConfig, path: Path, progress: tqdm) -> dict[str, float]:
+    """
+    Pre-train SEMDICE reward-free on the domain and save it.
+
+    :return: the wall-clock ``seconds`` it took
+    """
+    start = time.perf_counter()
+    env = make_vec_env(urlb_env_id(domain, "pretrain"), seed=seed)
+    policy_kwargs = {**network_kwargs(config), "state_net_arch": network_kwargs(config)["net_arch"]}
+    kwargs = common_kwargs(config, config.pretrain_steps, seed)
+    model = SEMDICE("MlpPolicy", env, policy_kwargs=policy_kwargs, **kwargs)
+    model.learn(config.pretrain_steps, callback=ProgressCallback(progress))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.stem + ".partial.zip")
+    model.save(partial)
+    os.replace(partial, path)
+    env.close()
+    return {"seconds": time.perf_counter() - start}
+
+
+def pretrained_source(pretrained_dir: Path, domain: str, seed: int) -> Path:
+    """:return: ``pretrained_dir``'s model of ``domain`` and ``seed``, which must exist"""
+    source = pretrained_dir / f"{domain}_semdice_seed{seed}.zip"
+    if not source.exists():
+        raise SystemExit(f"error: --pretrained-dir has no {source.name}; pre-train it or drop --pretrained-dir.")
+    return source
+
+
+def run_settings(config: FinetuneStudyConfig, pretrained: list[tuple[str, int]]) -> dict[str, Any]:
+    """
+    What every run's result depends on, hashed into the cache folder's name. Besides the budget, that is
+    each adopted model's content, or (when the study pre-trains) SEMDICE's class defaults: a re-made model
+    or a changed default must not reuse the runs of the old one. The folder the models lie in is not part
+    of it, so models moved elsewhere keep their runs.
+
+    :param pretrained: the (domain, seed) pairs whose model the grid fine-tunes
+    """
+    settings: dict[str, Any] = {name: getattr(config, name) for name in RUN_SETTINGS}
+    models = config.pretrained_dir
+    if models is None:
+        settings["semdice_defaults"] = semdice_defaults()
+        return settings
+    settings["pretrained_models"] = {
+        f"{domain}_seed{seed}": hashlib.sha1(pretrained_source(models, domain, seed).read_bytes()).hexdigest()[:12]
+        for domain, seed in pretrained
+    }
+    return settings
+
+
+def cache_folder(config: FinetuneStudyConfig, settings: dict[str, Any]) -> Path:
+    """:return: the cache folder of the runs made with ``settings`` (:func:`run_settings`), named by their hash"""
+    fingerprint = hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    # Absolute: Ray workers need not share this process's working directory.
+    return config.cache_dir.resolve() / fingerprint
+
+
+def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[tuple[str, int]]) -> None:
+    """
+    Put the models of ``pretrained_dir`` (``scripts/benchmark_urlb.py --save-models``'s
+    ``<domain>_semdice_seed<seed>.zip``) where the study looks for its pre-trained models, so that
+    nothing is pre-trained again.
+
+    :param folder: the study's cache folder (:func:`cache_folder`)
+    :param needed: the (domain, seed) pairs whose model the grid fine-tunes
+    :raises ValueError: for a configuration without ``pretrained_dir``
+    """
+    if config.pretrained_dir is None:
+        raise ValueError("the configuration has no pretrained_dir to adopt models from.")
+    for domain, seed in needed:
+        source = pretrained_source(config.pretrained_dir, domain, seed)
+        data = load_from_zip_file(source, device="cpu", load_data=True)[0]
+        if data is None:
+            raise SystemExit(f"error: {source} holds no model data: pass a zip that SEMDICE.save wrote.")
+        steps = int(data["num_timesteps"])
+        if steps != config.pretrain_steps:
+            raise SystemExit(
+                f"error: {source} was pre-trained for {steps} steps, not --pretrain-steps {config.pretrain_steps}: "
+                f"pass --pretrain-steps {steps}."
+            )
+        # The fine-tuned arms take the pre-trained networks: scratch must get the same ones to be comparable.
+        # A model built with SEMDICE's default networks saved no net_arch: SACPolicy's default.
+        net_arch = data["policy_kwargs"].get("net_arch") or list(DEFAULT_NET_ARCH)
+        if net_arch != network_kwargs(config)["net_arch"]:
+            raise SystemExit(
+                f"error: {source} has hidden layers {net_arch}, not --net-width {config.net_width}'s "
+                f"{network_kwargs(config)['net_arch']}: pass the --net-width it was pre-trained with."
+            )
+        target = pretrained_path(folder, domain, seed)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, target)
+
+
+def finetune(
+    domain: str, task: str, arm: str, seed: int, config: FinetuneStudyConfig, folder: Path, progress: tqdm
+) -> dict[str, Any]:
+    """
+    Train SAC on one task in one arm, with an evaluation curve.
+
+    :param arm: one of ``ARMS``
+    :param folder: the cache folder, holding the pre-trained models; each run's ``evaluations.npz`` goes there too
+    :return: the run's evaluation curve (``timesteps``, mean ``returns``), ``final_return``, ``seconds``, and
+        the ``warm_start`` it ran with
+    """
+    start = time.perf_counter()
+    env_id = urlb_env_id(domain, task)
+    env = make_vec_env(env_id, seed=seed)
+    eval_env = make_vec_env(env_id, seed=seed + EVAL_SEED_OFFSET)
+    kwargs = common_kwargs(config, config.finetune_steps, seed)
+    model: OffPolicyAlgorithm
+    if arm == SCRATCH:
+        model = SAC("MlpPolicy", env, policy_kwargs=network_kwargs(config), **kwargs)
+    else:
+        path = pretrained_path(folder, domain, seed)
+        model = make_finetune_model("sac", env, path, warm_start=arm_warm_start(arm, config.warm_start), **kwargs)
+
+    episodes = config.eval_episodes[domain]
+    # Without return_episode_rewards, the mean return over the episodes.
+    initial_return = cast(float, evaluate_policy(model, eval_env, n_eval_episodes=episodes)[0])
+    evaluations = EvalCallback(
+        eval_env,
+        n_eval_episodes=episodes,
+        eval_freq=config.eval_every,
+        # EvalCallback keeps its results only when it also writes them.
+        log_path=str(folder / "evaluations" / f"{domain}_{task}_{arm}_seed{seed}"),
+        verbose=0,
+    )
+    model.learn(config.finetune_steps, callback=[evaluations, ProgressCallback(progress)])
+    env.close()
+    eval_env.close()
+    returns = [float(initial_return), *(float(np.mean(results)) for results in evaluations.evaluations_results)]
+    seconds = time.perf_counter() - start
+    progress.write(f"{domain} {task}, {arm_label(arm)}, seed {seed}: final return {returns[-1]:.1f} ({seconds:.0f} s)")
+    return {
+        "domain": domain,
+        "task": task,
+        "arm": arm,
+        "seed": seed,
+        "warm_start": recorded_warm_start(arm, config.warm_start),
+        "timesteps": [0, *evaluations.evaluations_timesteps],
+        "returns": returns,
+        "final_return": returns[-1],
+        "seconds": seconds,
+    }
+
+
+def is_done(
+    cache: dict[str, Any], domain: str, task: str, arm: str, seed: int, base: dict[str, Any] | None = None
+) -> bool:
+    """:return: whether the cache holds the run, made with the arm's current warm start (``base``: ``--warm-start``)"""
+    run = cache.get(run_key(domain, task, arm, seed))
+    return run is not None and run.get("warm_start") == recorded_warm_start(arm, base)
+
+
+def run_study(config: FinetuneStudyConfig, runs: list[tuple[str, str, str, int]], folder: Path) -> dict[str, Any]:
+    """
+    Do every run the cache does not hold yet, under one progress bar counting env steps: first the
+    pre-training and the from-scratch runs, then the fine-tuning runs whose pre-trained model exists.
+
+    :return: the cache's runs
+    """
+    cache_path = folder / "runs.json"
+    cache = load_json(cache_path)
+    pending = [run for run in runs if not is_done(cache, *run, config.warm_start)]
+    to_pretrain = sorted(
+        {(d, s) for d, _, arm, s in pending if arm != SCRATCH and not pretrained_path(folder, d, s).exists()}
+    )
+    pretraining = {
+        (domain, seed): GridRun(
+            pretrain_key(domain, seed),
+            f"pre-training SEMDICE on {domain}, seed {seed}",
+            pretrain,
+            (domain, seed, config, pretrained_path(folder, domain, seed)),
+            config.pretrain_steps,
+        )
+        for domain, seed in to_pretrain
+    }
+    finetuning = {
+        (domain, task, arm, seed): GridRun(
+            run_key(domain, task, arm, seed),
+            f"{arm_label(arm)} on {domain} {task}, seed {seed}",
+            finetune,
+            (domain, task, arm, seed, config, folder),
+            config.finetune_steps,
+        )
+        for domain, task, arm, seed in pending
+    }
+    scratch = [run for (_, _, arm, _), run in finetuning.items() if arm == SCRATCH]
+    total = len(pretraining) * config.pretrain_steps + len(pending) * config.finetune_steps
+    with tqdm(total=total, desc="finetune study", unit="step", unit_scale=True) as progress:
+        failed = run_grid([*pretraining.values(), *scratch], cache_path, progress, config.workers, config.ray_address)
+        failed_keys = {run.key for run in failed}
+        not_pretrained = {pair for pair, run in pretraining.items() if run.key in failed_keys}
+        from_semdice = [((d, s), run) for (d, _, arm, s), run in finetuning.items() if arm != SCRATCH]
+        # A fine-tuning run whose pre-training failed fails with it.
+        failed += [run for pair, run in from_semdice if pair in not_pretrained]
+        ready = [run for pair, run in from_semdice if pair not in not_pretrained]
+        failed += run_grid(ready, cache_path, progress, config.workers, config.ray_address)
+    if failed:
+        raise SystemExit(failure_message(failed))
+    return load_json(cache_path)
