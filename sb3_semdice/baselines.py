@@ -110,7 +110,7 @@ class APTReplayBuffer(ReplayBuffer):
         APT's reward of each observation, from its nearest neighbours among the others; it also
         updates the running RMS of the distances (when ``knn_rms``).
 
-        :param observations: A batch of observations, shape [B, *obs_shape], B > ``knn_k``.
+        :param observations: A batch of observations, shape ``[B, *obs_shape]``, B > ``knn_k``.
         :return: The rewards, shape [B, 1].
         """
         flat_observations = observations.flatten(start_dim=1).float()

@@ -78,8 +78,11 @@ def merge_json(path: Path, entries: dict[str, Any]) -> dict[str, Any]:
 
 
 def relative_to(path: Path | str, root: Path) -> str:
-    """:return: ``path`` relative to ``root`` when it lies inside it (so that a JSON does not record the machine's
-    folders), else absolute"""
+    """
+    A path as a JSON records it: relative where it can be, so that the file does not record the machine's folders.
+
+    :return: ``path`` relative to ``root`` when it lies inside it, else absolute
+    """
     resolved = Path(path).resolve()
     return str(resolved.relative_to(root.resolve())) if resolved.is_relative_to(root.resolve()) else str(resolved)
 

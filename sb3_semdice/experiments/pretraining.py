@@ -93,8 +93,10 @@ class PlannedRun(NamedTuple):
 
 
 def unmatched_settings(settings: PretrainingSettings) -> list[str]:
-    """:return: each network or optimisation setting in which SEMDICE (class defaults + ``semdice_kwargs``) and APT
-    differ"""
+    """
+    :return: each network or optimisation setting in which SEMDICE (class defaults + ``semdice_kwargs``) and APT
+        differ
+    """
     defaults = semdice_defaults()
     semdice, policy = defaults["SEMDICE"], defaults["SEMDICEPolicy"]
     semdice.update(settings.semdice_kwargs)
@@ -149,8 +151,10 @@ def method_config(settings: PretrainingSettings, method: str) -> dict[str, Any]:
 
 
 def run_config(settings: PretrainingSettings, method: str) -> dict[str, Any]:
-    """:return: everything a run of ``method`` depends on, SEMDICE's class defaults included (its cache key's
-    input)"""
+    """
+    :return: everything a run of ``method`` depends on, SEMDICE's class defaults included (its cache key's
+        input)
+    """
     config = {**shared_config(settings), "model": method_config(settings, method)}
     if method == "semdice":
         config["class_defaults"] = semdice_defaults(config["model"])
@@ -319,8 +323,10 @@ def add_steps_to_reach_apt(result: dict[str, Any], domains: list[str]) -> None:
 
 
 def markdown_table(result: dict[str, Any], domains: list[str], methods: list[str]) -> str:
-    """:return: the final entropy of each method on each domain (mean ± std over seeds), and the steps each needs to
-    reach APT's final entropy where every domain ran APT"""
+    """
+    :return: the final entropy of each method on each domain (mean ± std over seeds), and the steps each needs to
+        reach APT's final entropy where every domain ran APT
+    """
     with_apt = all("apt" in result[domain] for domain in domains)
     header = " | ".join(methods) + (" | steps to reach APT's final: " + " / ".join(methods) if with_apt else "")
     lines = [f"| domain | {header} |", "|---|" + "---|" * (len(methods) + with_apt)]

@@ -143,11 +143,13 @@ class GaussianObservationEnv(gym.Env):
         return self.np_random.standard_normal(self.observation_space.shape, dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """:return: a fresh standard-normal observation and an empty info"""
         super().reset(seed=seed)
         self._t = 0
         return self._observation(), {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """:return: a fresh observation, reward 0, never terminated, truncated after ``EPISODE_LENGTH`` steps"""
         self._t += 1
         return self._observation(), 0.0, False, self._t >= EPISODE_LENGTH, {}
 
