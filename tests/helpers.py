@@ -1,9 +1,10 @@
-"""Small environments for the tests."""
+"""Small environments, model settings and helpers shared by the tests."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from gymnasium import spaces
 
 
@@ -52,3 +53,19 @@ class EpisodeMarkerEnv(gym.Env):
         ended = self.t >= self.episode_length
         reward = float(self.np_random.normal())
         return self._obs(), reward, ended and not self.truncate, ended and self.truncate, {}
+
+
+# The model most tests build: updates from step 64 on, on batches of 32, with small networks, seeded.
+TINY = dict(learning_starts=64, batch_size=32, policy_kwargs=dict(net_arch=[32, 32], state_net_arch=[32, 32]), seed=0)
+# Smaller still, unseeded and with a small buffer: for tests that build a model to refuse an argument or save it.
+MINIMAL = dict(
+    learning_starts=64, batch_size=32, buffer_size=1000, policy_kwargs=dict(net_arch=[8], state_net_arch=[8])
+)
+# The networks and run of the tests that compare the Q ensemble with SB3's critic and its saved layout.
+ARCH = dict(net_arch=[16, 16], state_net_arch=[16, 16])
+FAST = dict(learning_starts=40, batch_size=32, seed=0)
+
+
+def policy_parameters(model) -> th.Tensor:
+    """Every parameter of the model's policy, flattened into one tensor."""
+    return th.cat([p.detach().flatten() for p in model.policy.parameters()])

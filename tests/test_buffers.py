@@ -3,12 +3,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from gymnasium import spaces
+from helpers import EpisodeMarkerEnv
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_semdice import SEMDICE, DICEReplayBuffer, DictDICEReplayBuffer
 from sb3_semdice.common.buffers import DICEReplayBufferSamples, DictDICEReplayBufferSamples, held_nbytes
-from tests.helpers import EpisodeMarkerEnv
 
 # The buffers are filled without updates on purpose.
 pytestmark = pytest.mark.filterwarnings("ignore:total_timesteps=.*before any update")
@@ -116,7 +116,7 @@ def test_replay_buffer_survives_save_and_load(tmp_path, buffer_size):
     fresh = _collect(envs, buffer_size=buffer_size, steps=4)
     fresh.load_replay_buffer(tmp_path / "buffer.pkl")
     assert fresh.replay_buffer.pos == model.replay_buffer.pos
-    for saved, loaded in zip(_stored(model), _stored(fresh)):
+    for saved, loaded in zip(_stored(model), _stored(fresh), strict=True):
         np.testing.assert_array_equal(loaded, saved)
     # Collection goes on after loading; an env reset starts new episodes, never continues the saved ones.
     fresh.learn(60)

@@ -3,7 +3,9 @@ import math
 import numpy as np
 import pytest
 import torch as th
+from helpers import TINY
 
+from sb3_semdice import SEMDICE
 from sb3_semdice.common.density import (
     RunningMean,
     RunningRMS,
@@ -181,3 +183,53 @@ def test_running_mean_matches_numpy():
     for batch in values:
         running.update(batch)
     assert float(running.mean) == pytest.approx(float(th.cat(values).mean()), rel=1e-5)
+
+
+# SEMDICE's k-NN density options: the per-dimension standardisation and the density exponent.
+
+
+@pytest.mark.parametrize("knn_standardize", [True, False])
+def test_knn_standardize_makes_the_density_blind_to_each_dimension_scale(knn_standardize):
+    observations = th.as_tensor(np.random.default_rng(0).normal(size=(256, 3)), dtype=th.float32)
+    stretched = observations * th.tensor([1.0, 100.0, 0.01])
+    log_densities = []
+    for batch in (observations, stretched):
+        model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_standardize=knn_standardize, **TINY)
+        log_densities.append(model._log_density(batch).log_density)
+    if knn_standardize:
+        th.testing.assert_close(log_densities[0], log_densities[1], atol=1e-3, rtol=1e-4)
+    else:
+        assert not th.allclose(log_densities[0], log_densities[1], atol=0.1)
+
+
+@pytest.mark.parametrize(("knn_dim", "expected"), [("observation", 3.0), (2, 2.0)])
+def test_knn_dim_sets_the_density_exponent(knn_dim, expected):
+    observations = th.as_tensor(np.random.default_rng(0).normal(size=(256, 3)), dtype=th.float32)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=knn_dim, **TINY)
+    log_density, dim, _ = model._log_density(observations)
+    assert float(dim) == expected
+    reference = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim=1, **TINY)._log_density(observations).log_density
+    th.testing.assert_close(log_density, expected * reference)
+
+
+def test_knn_dim_intrinsic_finds_a_plane_in_three_dimensions(tmp_path):
+    generator = np.random.default_rng(0)
+    plane = np.zeros((256, 3))
+    plane[:, :2] = generator.uniform(-1, 1, size=(256, 2))
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_dim="intrinsic", **TINY)
+    dim = model._log_density(th.as_tensor(plane, dtype=th.float32)).dim
+    assert 1.6 < float(dim) < 2.4
+    model.learn(100)
+    assert "train/density_dim" in model.logger.name_to_value
+    model.save(tmp_path / "semdice.zip")
+    loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
+    th.testing.assert_close(loaded.policy.inverse_intrinsic_dim.mean, model.policy.inverse_intrinsic_dim.mean)
+
+
+def test_knn_standardize_learns_and_is_saved(tmp_path):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", knn_standardize=True, **TINY).learn(128)
+    assert float(model.policy.observation_std.count) == (128 - 64) * 32
+    model.save(tmp_path / "semdice.zip")
+    loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
+    assert loaded.knn_standardize
+    th.testing.assert_close(loaded.policy.observation_std.std, model.policy.observation_std.std)

@@ -1,6 +1,6 @@
 """
 The deep estimator against exact answers: the tabular dual, the Kozachenko-Leonenko estimate,
-the direction of the temperature updates, and the batch corner cases (copies, offsets, gSDE, n-step).
+the direction of the temperature updates, and the batch corner cases (copies, offsets).
 """
 
 import math
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import NStepReplayBuffer
+from helpers import TINY
 from torch import nn
 
 from sb3_semdice import SEMDICE
@@ -23,8 +23,6 @@ from sb3_semdice.common.density import (
 )
 from sb3_semdice.semdice.dual import LogDensity
 from sb3_semdice.tabular import TabularMDP, dual_value, semdice
-
-TINY = dict(learning_starts=64, batch_size=32, policy_kwargs=dict(net_arch=[32, 32], state_net_arch=[32, 32]), seed=0)
 
 # A 3-state, 2-action MDP with deterministic transitions, and data whose frequencies are multiples
 # of 1/24, so that a batch of 24 transitions holds each (s, a, s') exactly as often as d_D says.
@@ -100,7 +98,7 @@ def test_deep_dual_loss_is_the_tabular_dual(f_divergence):
         for _ in range(3):
             nu, mu = rng.normal(size=3), rng.normal(size=3)
             model = _model_with_tables(f_divergence, nu, mu)
-            loss = model._dual_loss(batch, density, th.tensor(alpha, dtype=th.float64))["dual_loss"]
+            loss = model._dual_loss(batch, density, th.tensor(alpha, dtype=th.float64), batch.observations)["dual_loss"]
             expected = dual_value(_mdp(), data_occupancy, alpha, nu, mu, f=f_divergence)
             assert loss.item() == pytest.approx(expected, rel=1e-12, abs=1e-12)
 
@@ -111,14 +109,14 @@ def test_deep_dual_gradient_vanishes_at_the_tabular_optimum(f_divergence):
     alpha = 0.5
     _, info = semdice(_mdp(), DATA_COUNTS / DATA_COUNTS.sum(), alpha, f=f_divergence)
     model = _model_with_tables(f_divergence, info["nu"], info["mu"])
-    loss = model._dual_loss(batch, density, th.tensor(alpha, dtype=th.float64))["dual_loss"]
+    loss = model._dual_loss(batch, density, th.tensor(alpha, dtype=th.float64), batch.observations)["dual_loss"]
     loss.backward()
     assert loss.item() == pytest.approx(info["dual_value"], rel=1e-10)
     np.testing.assert_allclose(model.nu_net.values.grad.numpy(), 0.0, atol=1e-8)
     np.testing.assert_allclose(model.mu_net.values.grad.numpy(), 0.0, atol=1e-8)
     # Away from the optimum it does not: the check above can fail.
     moved = _model_with_tables(f_divergence, info["nu"], info["mu"] + np.array([0.0, 0.1, 0.0]))
-    moved._dual_loss(batch, density, th.tensor(alpha, dtype=th.float64))["dual_loss"].backward()
+    moved._dual_loss(batch, density, th.tensor(alpha, dtype=th.float64), batch.observations)["dual_loss"].backward()
     assert np.abs(moved.mu_net.values.grad.numpy()).max() > 1e-3
 
 
@@ -216,19 +214,3 @@ def test_ent_coef_is_tuned_by_default_and_fixed_at_the_information_projection_we
     assert tuned.ent_coef_optimizer is not None and float(tuned._temperatures()[1]) == 1.0  # "auto" starts at 1
     fixed = SEMDICE("MlpPolicy", "Pendulum-v1", ent_coef=1.0, **TINY)
     assert fixed.ent_coef_optimizer is None and float(fixed._temperatures()[1]) == 1.0
-
-
-@pytest.mark.parametrize("gradient_steps, train_freq", [(2, 1), (-1, 4)])
-def test_gsde_with_several_gradient_steps_per_call(gradient_steps, train_freq):
-    model = SEMDICE(
-        "MlpPolicy", "Pendulum-v1", use_sde=True, gradient_steps=gradient_steps, train_freq=train_freq, **TINY
-    )
-    model.learn(96)
-    expected_updates = 2 * (96 - 64) if gradient_steps == 2 else 96 - 64
-    assert model._n_updates == expected_updates
-    assert all(th.isfinite(p).all() for p in model.policy.parameters())
-
-
-def test_n_step_replay_buffers_are_refused():
-    with pytest.raises(ValueError, match="NStepReplayBuffer.*n steps ahead"):
-        SEMDICE("MlpPolicy", "Pendulum-v1", replay_buffer_class=NStepReplayBuffer, **TINY)

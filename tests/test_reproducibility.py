@@ -1,4 +1,7 @@
-"""Fixed runs end with fixed weights: a change that is meant to keep behaviour must keep these digests."""
+"""
+The same seed gives the same weights, and fixed runs end with fixed weights: a change that is meant to keep
+behaviour must keep these digests.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +10,7 @@ import hashlib
 import gymnasium as gym
 import pytest
 import torch as th
+from helpers import TINY, policy_parameters
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
 from sb3_semdice import SEMDICE
@@ -44,3 +48,10 @@ def test_fixed_runs_end_with_the_recorded_weights(env_id: str, steps: int) -> No
     )
     model.learn(steps)
     assert state_dict_digest(model) == DIGESTS[env_id, steps]
+
+
+def test_same_seed_gives_identical_parameters():
+    first, second = (SEMDICE("MlpPolicy", "Pendulum-v1", **TINY).learn(128) for _ in range(2))
+    assert th.equal(policy_parameters(first), policy_parameters(second))
+    other = SEMDICE("MlpPolicy", "Pendulum-v1", **{**TINY, "seed": 1}).learn(128)
+    assert not th.equal(policy_parameters(first), policy_parameters(other))

@@ -5,9 +5,10 @@ SEMDICE's ``initial_state="p0"`` mode estimates the initial-state term of its du
 (1 - gamma) E_{s0 ~ p0}[nu(s0)], from these stored observations.
 
 A copy of the first observation per transition would add 42 % to SB3's memory on walker (46 % on
-quadruped), and even a 32-bit index per transition would add 1.8 %. So the buffers keep, per env, a small table of the episodes they hold: the step at which
-each began and its first observation. A transition finds its episode by binary search on its step,
-and the table costs one observation and 8 bytes per episode held, not per transition.
+quadruped), and even a 32-bit index per transition would add 1.8 %. So the buffers keep, per env, a
+small table of the episodes they hold: the step at which each began and its first observation. A
+transition finds its episode by binary search on its step, and the table costs one observation and
+8 bytes per episode held, not per transition.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ class DICEReplayBufferSamples(NamedTuple):
 
 
 class DictDICEReplayBufferSamples(NamedTuple):
-    """A batch of transitions with Dict observations and their episodes' first observations (``None`` when not stored)."""
+    """A batch of transitions with Dict observations and their episodes' first observations (``None`` if not stored)."""
 
     observations: TensorDict
     actions: th.Tensor
@@ -203,7 +204,7 @@ class _EpisodeStartTracker:
         env_inds = np.asarray(env_inds)
         order = np.argsort(env_inds, kind="stable")
         steps_by_env = np.split(steps[order], np.cumsum(np.bincount(env_inds, minlength=self.n_envs))[:-1])
-        per_env = [table.lookup(env_steps) for table, env_steps in zip(self._episode_tables, steps_by_env)]
+        per_env = [table.lookup(env_steps) for table, env_steps in zip(self._episode_tables, steps_by_env, strict=True)]
         unsort = np.argsort(order)
         return _map_observations(lambda *parts: np.concatenate(parts)[unsort], *per_env)
 
@@ -246,16 +247,20 @@ class DICEReplayBuffer(_EpisodeStartTracker, ReplayBuffer):
         dones = self.dones[batch_inds, env_inds] * (1 - self.timeouts[batch_inds, env_inds])
         initial_observations = None
         if self.store_initial_observations:
-            initial = self._normalize_obs(self.initial_observations(batch_inds, env_inds), env)
-            initial_observations = self.to_torch(initial)  # type: ignore[arg-type]
+            initial_observations = self._observations_to_torch(self.initial_observations(batch_inds, env_inds), env)
         return DICEReplayBufferSamples(
-            observations=self.to_torch(self._normalize_obs(self.observations[batch_inds, env_inds], env)),
+            observations=self._observations_to_torch(self.observations[batch_inds, env_inds], env),
             actions=self.to_torch(self.actions[batch_inds, env_inds]),
-            next_observations=self.to_torch(self._normalize_obs(next_obs, env)),
+            next_observations=self._observations_to_torch(next_obs, env),
             dones=self.to_torch(dones.reshape(-1, 1)),
             rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, env_inds].reshape(-1, 1), env)),
             initial_observations=initial_observations,
         )
+
+    def _observations_to_torch(self, observations: np.ndarray, env: VecNormalize | None) -> th.Tensor:
+        """Observations normalised by ``env``, as a tensor."""
+        # SB3 types _normalize_obs for Dict observations too: an array comes back an array.
+        return self.to_torch(self._normalize_obs(observations, env))  # type: ignore[arg-type]
 
 
 class DictDICEReplayBuffer(_EpisodeStartTracker, DictReplayBuffer):

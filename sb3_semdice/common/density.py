@@ -75,7 +75,7 @@ def _k_smallest(values: th.Tensor, k: int) -> th.Tensor:
 
 
 def _lane_length(k: int) -> int:
-    """The lanes :func:`_k_smallest_in_lanes` deals the columns into: as many as ``topk``'s partial sort needs (64 k)."""
+    """The lanes :func:`_k_smallest_in_lanes` deals the columns into: as many as ``topk``'s partial sort needs, 64 k."""
     return 2 ** math.ceil(math.log2(64 * k))
 
 

@@ -1,5 +1,6 @@
 """
-SEMDICE's dual loss on a batch, as a pure function of the state functions' values.
+SEMDICE's dual loss on a batch, as a pure function of the state functions' values, and what its terms say about the
+correction ratio w (:func:`dual_diagnostics`).
 
 SEMDICE's dual,
 
@@ -11,6 +12,8 @@ over the state space is an importance-sampled integral with the data as proposal
 log sum_s exp(-mu(s)) ~ logsumexp_i(-mu(s_i) - log d_D(s_i)) - log B. On a finite MDP with
 deterministic transitions, a batch holding each (s, a, s') with the data's frequency and the exact
 log d_D gives the tabular dual exactly (tests/test_estimator.py checks it).
+
+The optional gradient penalties on nu and mu (:func:`gradient_penalty`) are added to this loss.
 """
 
 from __future__ import annotations
@@ -19,7 +22,10 @@ import math
 from typing import NamedTuple
 
 import torch as th
+from torch import nn
+from torch.nn import functional as F
 
+from sb3_semdice.common.density import effective_sample_fraction, weighted_entropy
 from sb3_semdice.common.divergences import FDivergence
 
 
@@ -88,3 +94,48 @@ def dual_terms(
         "mu": mu,
         "discounted_next_nu": discounted_next_nu,
     }
+
+
+@th.no_grad()
+def dual_diagnostics(
+    terms: dict[str, th.Tensor], alpha: th.Tensor | float, divergence: FDivergence, fixed_units_log_density: th.Tensor
+) -> dict[str, th.Tensor]:
+    """
+    What the dual's terms say about the correction ratio w = relu(f'^-1(e / alpha)) and the proposal.
+
+    :param terms: :func:`dual_terms`'s result.
+    :param alpha: The f-divergence's weight it was computed with.
+    :param divergence: The f-divergence family it was computed with.
+    :param fixed_units_log_density: The data's log-density in the observation's own units (see :class:`LogDensity`).
+    :return: ``mean_e``, ``mean_w``, ``f_divergence`` (E_D[f(w)], which a tuned alpha holds at its target), the
+        effective sample fractions ``w_ess`` of w and ``proposal_ess`` of the proposal's weights, and
+        ``dual_state_entropy``, the entropy of the data reweighted by the proposal's weights.
+    """
+    scaled_e = terms["e"] / alpha
+    log_w = divergence.log_relu_f_prime_inv(scaled_e)
+    w = divergence.ratio(scaled_e)
+    return {
+        "mean_e": terms["e"].mean(),
+        "mean_w": w.mean(),
+        "f_divergence": divergence.f(w).mean(),
+        "w_ess": effective_sample_fraction(log_w),
+        "proposal_ess": effective_sample_fraction(terms["log_weights"]),
+        "dual_state_entropy": weighted_entropy(terms["log_weights"], fixed_units_log_density),
+    }
+
+
+def gradient_penalty(value_net: nn.Module, features: th.Tensor, threshold: float) -> th.Tensor:
+    """
+    mean relu(||grad_x f(x)|| - threshold)^2 at random interpolations between batch features,
+    which keeps nu and mu Lipschitz between the states the batch happens to contain.
+
+    :param value_net: The state function's network on features, f.
+    :param features: The batch's features, [B, features_dim].
+    :param threshold: The gradient norm above which the penalty applies.
+    """
+    shuffled = features[th.randperm(features.shape[0], device=features.device)]
+    mix = th.rand(features.shape[0], 1, device=features.device)
+    points = (mix * features + (1 - mix) * shuffled).detach().requires_grad_(True)
+    values = value_net(points)
+    (gradients,) = th.autograd.grad(values.sum(), points, create_graph=True)
+    return F.relu(gradients.norm(dim=1) - threshold).pow(2).mean()

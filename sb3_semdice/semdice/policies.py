@@ -10,20 +10,31 @@ from __future__ import annotations
 
 import math
 from functools import cache, partial
+from itertools import pairwise
 from typing import Any
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
-from stable_baselines3.common.preprocessing import get_action_dim, is_image_space, preprocess_obs
+from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-from sb3_semdice.common.density import RunningMean, RunningRMS, RunningStd
+from sb3_semdice.common.density import (
+    RunningMean,
+    RunningRMS,
+    RunningStd,
+    inverse_intrinsic_dimension,
+    knn_distances,
+    knn_log_density,
+    kozachenko_leonenko_log_density,
+)
 from sb3_semdice.common.torch_layers import FlattenDictExtractor
-from sb3_semdice.common.validation import is_int, is_real
+from sb3_semdice.semdice.arguments import check_policy_arguments
+from sb3_semdice.semdice.dual import LogDensity
+from sb3_semdice.semdice.serialization import ensemble_optimizer_state, stack_q_network_state
 
 
 def create_state_function_net(features_dim: int, net_arch: list[int]) -> nn.Sequential:
@@ -41,7 +52,7 @@ def create_state_function_net(features_dim: int, net_arch: list[int]) -> nn.Sequ
     if len(net_arch) == 0:
         raise ValueError("The nu/mu networks need at least one hidden layer: pass a non-empty state_net_arch.")
     layers: list[nn.Module] = [nn.Linear(features_dim, net_arch[0]), nn.LayerNorm(net_arch[0]), nn.Tanh()]
-    for in_dim, out_dim in zip(net_arch[:-1], net_arch[1:]):
+    for in_dim, out_dim in pairwise(net_arch):
         layers += [nn.Linear(in_dim, out_dim), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(net_arch[-1], 1))
     return nn.Sequential(*layers)
@@ -58,6 +69,13 @@ def _relus_in_place(module: nn.Module) -> None:
             submodule.inplace = True
 
 
+def concat_observations(*observations: PyTorchObs) -> PyTorchObs:
+    """Observations (arrays, or dicts of arrays key by key) concatenated along the batch."""
+    if isinstance(observations[0], dict):
+        return {key: th.cat([obs[key] for obs in observations]) for key in observations[0]}  # type: ignore[index]
+    return th.cat(observations)  # type: ignore[arg-type]
+
+
 class StateFunction(BaseModel):
     """
     A scalar function of the state, s -> R, used for SEMDICE's nu (Bellman-flow multiplier)
@@ -70,6 +88,8 @@ class StateFunction(BaseModel):
     :param features_dim: Size of the features.
     :param normalize_images: Whether to divide image observations by 255.
     """
+
+    features_extractor: BaseFeaturesExtractor
 
     def __init__(
         self,
@@ -142,6 +162,8 @@ class EnsembleCritic(BaseModel):
         gradient of the Q loss reaches it, as in SB3.
     """
 
+    features_extractor: BaseFeaturesExtractor
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -151,7 +173,7 @@ class EnsembleCritic(BaseModel):
         features_dim: int,
         activation_fn: type[nn.Module] = nn.ReLU,
         normalize_images: bool = True,
-        n_critics: int = 2,
+        n_critics: int = 1,
         share_features_extractor: bool = True,
     ):
         super().__init__(
@@ -161,9 +183,7 @@ class EnsembleCritic(BaseModel):
         self.n_critics = n_critics
         self.share_features_extractor = share_features_extractor
         sizes = [features_dim + get_action_dim(self.action_space), *self.net_arch, 1]
-        self.layers = nn.ModuleList(
-            EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:])
-        )
+        self.layers = nn.ModuleList(EnsembleLinear(n_critics, n_in, n_out) for n_in, n_out in pairwise(sizes))
         self.activation = activation_fn()
         _relus_in_place(self.activation)
 
@@ -193,77 +213,25 @@ class EnsembleCritic(BaseModel):
         """Head ``index``'s weights as the state dict of SB3's ``ContinuousCritic.q_networks[index]``."""
         state = {}
         for position, layer in enumerate(self.layers):
+            assert isinstance(layer, EnsembleLinear)
             # create_mlp puts an activation module between consecutive linear layers.
             state[f"{2 * position}.weight"] = layer.weight[index].detach().t().clone()
             state[f"{2 * position}.bias"] = layer.bias[index, 0].detach().clone()
         return state
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
-        _stack_q_networks(state_dict, prefix, self.n_critics, len(self.layers))
+        stack_q_network_state(state_dict, prefix, self.n_critics, len(self.layers))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-
-def _stack_q_networks(state_dict: dict[str, Any], prefix: str, n_critics: int, n_layers: int) -> None:
-    """Rewrite, in place, SB3 ``ContinuousCritic`` keys (``qf{i}.{2j}.weight``) as :class:`EnsembleCritic` keys."""
-    if f"{prefix}qf0.0.weight" not in state_dict:
-        return
-    for position in range(n_layers):
-        weights, biases = [], []
-        for index in range(n_critics):
-            weights.append(state_dict.pop(f"{prefix}qf{index}.{2 * position}.weight").t())
-            biases.append(state_dict.pop(f"{prefix}qf{index}.{2 * position}.bias").unsqueeze(0))
-        state_dict[f"{prefix}layers.{position}.weight"] = th.stack(weights)
-        state_dict[f"{prefix}layers.{position}.bias"] = th.stack(biases)
 
 
 @cache
 def _fused_adam_on_cpu() -> bool:
-    """Whether this torch has a fused Adam for CPU tensors (since 2.4; the policy is built on the CPU, CUDA had it before)."""
+    """Whether this torch has a fused Adam for CPU tensors, where the policy is built: since 2.4 (on CUDA, before)."""
     try:
         th.optim.Adam([nn.Parameter(th.zeros(1))], fused=True)
     except RuntimeError:
         return False
     return True
-
-
-def _sb3_critic_optimizer_state(
-    n_leading: int, n_critics: int, n_layers: int, optimizer: th.optim.Optimizer, state_dict: dict[str, Any]
-) -> dict[str, Any]:
-    """
-    An optimizer state dict saved for SB3 ``ContinuousCritic`` parameters (the extractor's
-    ``n_leading`` ones, then per head per layer a weight and a bias) mapped onto
-    :class:`EnsembleCritic`'s (the extractor's, then per layer a stacked weight and bias);
-    any other state dict is returned unchanged.
-    """
-    if len(state_dict["param_groups"]) != 1:
-        return state_dict
-    (group,) = state_dict["param_groups"]
-    ids, state = group["params"], state_dict["state"]
-    if len(ids) != n_leading + 2 * n_critics * n_layers:
-        return state_dict
-    # With one head both layouts list the same parameters; only SB3's weights are 2-d.
-    first = state.get(ids[n_leading], {})
-    if n_critics == 1 and not any(th.is_tensor(value) and value.dim() == 2 for value in first.values()):
-        return state_dict
-    new_state = {position: state[ids[position]] for position in range(n_leading) if ids[position] in state}
-    for position in range(n_layers):
-        for kind in (0, 1):  # weight, bias
-            members = [
-                state.get(ids[n_leading + 2 * (index * n_layers + position) + kind]) for index in range(n_critics)
-            ]
-            if all(member is not None for member in members):
-                new_state[n_leading + 2 * position + kind] = {
-                    name: _stack_per_parameter([member[name] for member in members], is_weight=kind == 0)
-                    for name in members[0]
-                }
-    return {"state": new_state, "param_groups": [{**group, "params": list(range(n_leading + 2 * n_layers))}]}
-
-
-def _stack_per_parameter(values: list[Any], is_weight: bool) -> Any:
-    """One optimizer statistic of the heads' layers stacked as the ensemble's parameter; a scalar (Adam's step) is shared."""
-    if not th.is_tensor(values[0]) or values[0].dim() == 0:
-        return values[0]
-    return th.stack([value.t() if is_weight else value.unsqueeze(0) for value in values])
 
 
 # The fixed actor std of the default "auto" (scripts/tune_semdice.py, README "How the defaults were chosen").
@@ -296,6 +264,9 @@ class SEMDICEPolicy(SACPolicy):
         noise matrix replaces the log-std layer.
     """
 
+    critic: EnsembleCritic  # type: ignore[assignment]  # SACPolicy declares SB3's ContinuousCritic
+    actor_std: float | None
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -317,18 +288,12 @@ class SEMDICEPolicy(SACPolicy):
         state_net_arch: list[int] | None = None,
         actor_std: float | str | None = "auto",
     ):
-        _check_observation_space(observation_space, features_extractor_class)
-        _check_network_arguments(state_net_arch, n_critics)
         if actor_std == "auto":
             actor_std = None if use_sde else DEFAULT_ACTOR_STD
-        if actor_std is not None and not (is_real(actor_std) and math.isfinite(actor_std)):
-            raise TypeError(f"actor_std must be a positive float, None to learn the std, or 'auto', got {actor_std!r}.")
-        if actor_std is not None and not actor_std > 0:
-            raise ValueError(f"actor_std must be > 0 (or None to learn the std), got {actor_std}.")
-        if actor_std is not None and use_sde:
-            raise ValueError(
-                "actor_std fixes SAC's log-std layer, which gSDE does not have: drop actor_std or use_sde."
-            )
+        check_policy_arguments(
+            observation_space, features_extractor_class, state_net_arch, n_critics, actor_std, use_sde
+        )
+        assert not isinstance(actor_std, str)  # check_policy_arguments refused any other string
         self.actor_std = actor_std
         super().__init__(
             observation_space,
@@ -383,6 +348,7 @@ class SEMDICEPolicy(SACPolicy):
         _relus_in_place(self.actor.latent_pi)
         if self.actor_std is not None:
             log_std_layer = self.actor.log_std
+            assert isinstance(log_std_layer, nn.Linear)  # gSDE's log-std is a parameter, but actor_std excludes gSDE
             with th.no_grad():
                 log_std_layer.weight.zero_()
                 log_std_layer.bias.fill_(math.log(self.actor_std))
@@ -408,7 +374,7 @@ class SEMDICEPolicy(SACPolicy):
         # Models saved with SB3's ContinuousCritic hold its optimizer state: map it onto the heads.
         n_layers = len(self.critic.layers)
         self.critic.optimizer.register_load_state_dict_pre_hook(
-            partial(_sb3_critic_optimizer_state, len(critic_parameters) - 2 * n_layers, self.critic.n_critics, n_layers)
+            partial(ensemble_optimizer_state, len(critic_parameters) - 2 * n_layers, self.critic.n_critics, n_layers)
         )
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
@@ -437,6 +403,62 @@ class SEMDICEPolicy(SACPolicy):
         """The observation as one float vector per sample, the space the k-NN density lives in."""
         return self.observation_flattener(preprocess_obs(obs, self.observation_space, self.normalize_images))
 
+    @th.no_grad()
+    def knn_log_density(
+        self, flat_obs: th.Tensor, k: int, dim: th.Tensor | None, shift: float, standardize: bool
+    ) -> LogDensity:
+        """
+        The data's k-NN log-density at each batch state, estimated inside the batch with copies of a
+        state excluded from its neighbours, in two forms (see :class:`LogDensity`); updates the
+        running scales.
+
+        :param flat_obs: The batch's flat observations.
+        :param k: The neighbours per state.
+        :param dim: The density exponent, or ``None`` for the running estimate of the data's intrinsic dimension.
+        :param shift: The floor added to the RMS-normalised k-NN distance before the log.
+        :param standardize: Divide each observation dimension by its running standard deviation first.
+        """
+        if standardize:
+            flat_obs = self.observation_std.standardize(flat_obs)
+        distances = knn_distances(flat_obs, k, exclude_duplicates=True)
+        mean_distances = distances.mean(dim=1)
+        self.distance_rms.update(mean_distances)
+        if dim is None:
+            self.inverse_intrinsic_dim.update(inverse_intrinsic_dimension(distances))
+            dim = 1.0 / self.inverse_intrinsic_dim.mean
+        batch_size, observation_size = flat_obs.shape
+        fixed_units = kozachenko_leonenko_log_density(distances[:, -1], observation_size, k, batch_size)
+        if standardize:
+            # The distances are in units of the running std: map the density back to the observation's units.
+            fixed_units = fixed_units - th.log(self.observation_std.std).sum()
+        return LogDensity(
+            log_density=knn_log_density(mean_distances, dim, scale=self.distance_rms.rms, shift=shift),
+            dim=dim,
+            fixed_units_log_density=fixed_units,
+        )
+
+    def critic_features(self, obs: PyTorchObs, flat_obs: th.Tensor) -> th.Tensor:
+        """What the Q heads read in both passes: ``flat_obs``, ``obs`` flattened, when their extractor flattens."""
+        return flat_obs if self.shares_flat_features else self.critic.features(obs)
+
+    def state_features(self, state_function: StateFunction, obs: PyTorchObs, flat_obs: th.Tensor) -> th.Tensor:
+        """What a state function's value net reads: ``flat_obs``, ``obs`` flattened, when its extractor flattens."""
+        if self.shares_flat_features:
+            return flat_obs
+        return state_function.extract_features(obs, state_function.features_extractor)
+
+    def state_values(self, state_function: nn.Module, observations: list[PyTorchObs], flat_obs: th.Tensor) -> th.Tensor:
+        """
+        A state function at the observations concatenated, shape [sum of their batch sizes], in one pass; from
+        ``flat_obs``, ``observations[0]`` flattened, when its extractor flattens.
+
+        :param state_function: nu, mu, or any module that maps observations to values [B, 1].
+        """
+        if self.shares_flat_features and isinstance(state_function, StateFunction):
+            features = th.cat([flat_obs, *(self.flat_observations(obs) for obs in observations[1:])])
+            return state_function.value_net(features).flatten()
+        return state_function(concat_observations(*observations)).flatten()
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
@@ -462,38 +484,6 @@ class SEMDICEPolicy(SACPolicy):
                 module.__dict__["training"] = mode  # all that nn.Module.train does to each module
             else:
                 module.train(mode)
-
-
-def _check_network_arguments(state_net_arch: Any, n_critics: Any) -> None:
-    """Refuse what would otherwise fail deep inside torch, or build no network at all."""
-    if state_net_arch is not None and not (
-        isinstance(state_net_arch, (list, tuple))
-        and len(state_net_arch) > 0
-        and all(is_int(width) and width > 0 for width in state_net_arch)
-    ):
-        raise TypeError(
-            f"state_net_arch must be a non-empty list of positive ints (the hidden layer sizes of nu and mu), got {state_net_arch!r}."
-        )
-    if not (is_int(n_critics) and n_critics >= 1):
-        raise ValueError(f"n_critics must be an int >= 1 (the number of Q networks), got {n_critics!r}.")
-
-
-def _check_observation_space(observation_space: spaces.Space, features_extractor_class: type) -> None:
-    """Refuse observation spaces the chosen policy would silently mishandle."""
-    subspaces = observation_space.spaces.values() if isinstance(observation_space, spaces.Dict) else [observation_space]
-    flattens = issubclass(features_extractor_class, (FlattenExtractor, FlattenDictExtractor))
-    if flattens and any(is_image_space(subspace, check_channels=False) for subspace in subspaces):
-        raise ValueError(
-            f"SEMDICE's policies are state-based, but the observation space {observation_space} holds images: "
-            "the k-NN state density and the MLPs would run on raw pixels. Use state observations "
-            "(e.g. sb3_semdice.envs or Shimmy's dm_control ids), or pass "
-            "policy_kwargs=dict(features_extractor_class=...) with an image encoder of your own."
-        )
-    if isinstance(observation_space, spaces.Dict) and issubclass(features_extractor_class, FlattenExtractor):
-        raise ValueError(
-            f"The observation space is a Dict ({list(observation_space.spaces)}): use "
-            'SEMDICE("MultiInputPolicy", env), or flatten it with gymnasium.wrappers.FlattenObservation.'
-        )
 
 
 class MultiInputPolicy(SEMDICEPolicy):

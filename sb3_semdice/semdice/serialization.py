@@ -1,13 +1,20 @@
-"""Reading SEMDICE model zips: the checks that name what is wrong with a file, and models saved by earlier layouts."""
+"""
+Reading SEMDICE model zips and replay buffers: the checks that name what is wrong with a file, and the conversion
+of models saved by earlier layouts. Those held SB3's ``ContinuousCritic`` (one module per Q head, whose weights and
+Adam statistics :class:`~sb3_semdice.semdice.policies.EnsembleCritic` loads stacked), or two Q heads by default.
+"""
 
 from __future__ import annotations
 
 import io
 import json
 import os
+import pathlib
 import pickle
 import zipfile
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch as th
@@ -15,7 +22,10 @@ from stable_baselines3.common.save_util import json_to_data
 
 
 def _saved_by(data: Any) -> str:
-    """The algorithm an SB3 zip was saved by, read from its ``data``'s policy module (``stable_baselines3.sac.policies``: SAC)."""
+    """
+    The algorithm an SB3 zip was saved by, read from its ``data``'s policy module (``stable_baselines3.sac.policies``:
+    SAC).
+    """
     policy_class = data.get("policy_class") if isinstance(data, dict) else None
     module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
     if module == "stable_baselines3.common.policies":
@@ -61,6 +71,33 @@ def check_model_file(path: str | os.PathLike) -> str:
     return name
 
 
+@contextmanager
+def unreadable_tensors_named(name: str) -> Iterator[None]:
+    """
+    Inside the block, raise torch's error for a ``policy.pth`` it cannot unpickle as one naming the model file,
+    instead of torch's advice about ``weights_only``, which points the wrong way.
+
+    :param name: How the error names the model file.
+    """
+    try:
+        yield
+    except (pickle.UnpicklingError, EOFError) as error:
+        raise ValueError(
+            f"{name} holds a tensor file that cannot be read ({type(error).__name__}): it is corrupted. "
+            "Save the model again."
+        ) from None
+
+
+def check_loaded_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase, initial_state: str) -> None:
+    """Refuse a loaded replay buffer without the episodes' first observations when ``initial_state="p0"`` reads them."""
+    if initial_state == "p0" and not getattr(buffer, "store_initial_observations", False):
+        raise ValueError(
+            f"{path} holds a {type(buffer).__name__} without the episodes' first observations, which "
+            'initial_state="p0" reads: load it into a model with initial_state="data", or collect it with '
+            'initial_state="p0".'
+        )
+
+
 def with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any] | None) -> dict[str, Any] | None:
     """
     ``custom_objects`` plus the saved ``policy_kwargs`` with the number of Q heads that the saved weights hold, when
@@ -71,7 +108,7 @@ def with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any
     """
     if custom_objects is not None and "policy_kwargs" in custom_objects:
         return custom_objects
-    start = source.tell() if isinstance(source, io.IOBase) else None
+    start = source.tell() if isinstance(source, io.IOBase) else 0
     try:
         with zipfile.ZipFile(source) as archive:
             policy_kwargs = json_to_data(archive.read("data").decode()).get("policy_kwargs") or {}
@@ -79,7 +116,7 @@ def with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any
     except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, pickle.UnpicklingError, EOFError):
         return custom_objects  # SB3's load reports what is wrong with the file
     finally:
-        if start is not None:
+        if isinstance(source, io.IOBase):
             source.seek(start)
     stacked = state.get("critic.layers.0.weight")
     n_critics = (
@@ -90,3 +127,60 @@ def with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any
     if "n_critics" in policy_kwargs or n_critics == 0:
         return custom_objects
     return {**(custom_objects or {}), "policy_kwargs": {**policy_kwargs, "n_critics": n_critics}}
+
+
+def stack_q_network_state(state_dict: dict[str, Any], prefix: str, n_critics: int, n_layers: int) -> None:
+    """
+    Rewrite, in place, the keys of SB3's ``ContinuousCritic`` (``qf{i}.{2j}.weight``, [out, in]) in a critic's
+    state dict as :class:`~sb3_semdice.semdice.policies.EnsembleCritic`'s (``layers.{j}.weight``, [heads, in, out]);
+    a state dict of the ensemble's layout is left as it is.
+    """
+    if f"{prefix}qf0.0.weight" not in state_dict:
+        return
+    for position in range(n_layers):
+        weights, biases = [], []
+        for index in range(n_critics):
+            weights.append(state_dict.pop(f"{prefix}qf{index}.{2 * position}.weight").t())
+            biases.append(state_dict.pop(f"{prefix}qf{index}.{2 * position}.bias").unsqueeze(0))
+        state_dict[f"{prefix}layers.{position}.weight"] = th.stack(weights)
+        state_dict[f"{prefix}layers.{position}.bias"] = th.stack(biases)
+
+
+def ensemble_optimizer_state(
+    n_leading: int, n_critics: int, n_layers: int, optimizer: th.optim.Optimizer, state_dict: dict[str, Any]
+) -> dict[str, Any]:
+    """
+    An optimizer state dict saved for SB3 ``ContinuousCritic`` parameters (the extractor's
+    ``n_leading`` ones, then per head per layer a weight and a bias) mapped onto
+    :class:`~sb3_semdice.semdice.policies.EnsembleCritic`'s (the extractor's, then per layer a stacked weight and
+    bias); any other state dict is returned unchanged. The critic optimizer's load-state-dict pre-hook.
+    """
+    if len(state_dict["param_groups"]) != 1:
+        return state_dict
+    (group,) = state_dict["param_groups"]
+    ids, state = group["params"], state_dict["state"]
+    if len(ids) != n_leading + 2 * n_critics * n_layers:
+        return state_dict
+    # With one head both layouts list the same parameters; only SB3's weights are 2-d.
+    first = state.get(ids[n_leading], {})
+    if n_critics == 1 and not any(th.is_tensor(value) and value.dim() == 2 for value in first.values()):
+        return state_dict
+    new_state = {position: state[ids[position]] for position in range(n_leading) if ids[position] in state}
+    for position in range(n_layers):
+        for kind in (0, 1):  # weight, bias
+            members = [
+                state.get(ids[n_leading + 2 * (index * n_layers + position) + kind]) for index in range(n_critics)
+            ]
+            if all(member is not None for member in members):
+                new_state[n_leading + 2 * position + kind] = {
+                    name: _stack_per_parameter([member[name] for member in members], is_weight=kind == 0)
+                    for name in members[0]
+                }
+    return {"state": new_state, "param_groups": [{**group, "params": list(range(n_leading + 2 * n_layers))}]}
+
+
+def _stack_per_parameter(values: list[Any], is_weight: bool) -> Any:
+    """One optimizer statistic of the heads' layers stacked as the ensemble's; a scalar (Adam's step) is shared."""
+    if not th.is_tensor(values[0]) or values[0].dim() == 0:
+        return values[0]
+    return th.stack([value.t() if is_weight else value.unsqueeze(0) for value in values])

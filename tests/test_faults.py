@@ -7,10 +7,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from helpers import TINY
 
 from sb3_semdice import SEMDICE
-
-TINY = dict(learning_starts=64, batch_size=32, policy_kwargs=dict(net_arch=[32, 32], state_net_arch=[32, 32]), seed=0)
 
 
 class NaNAtStep(gym.Wrapper):
@@ -81,6 +80,19 @@ def test_nan_batch_in_a_middle_gradient_step_changes_no_weight(bad_call):
     assert _all_finite(model)
 
 
+def test_nan_in_a_loss_names_the_term_and_the_update_and_changes_no_weight():
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
+    model.learn(70)
+    with th.no_grad():
+        model.mu_net.value_net[-1].bias.fill_(float("nan"))
+    before = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
+    with pytest.raises(FloatingPointError, match=r"dual loss's f-divergence term is nan at update 7 \(env step 70\)"):
+        model.train(gradient_steps=1, batch_size=32)
+    for name, parameter in model.policy.named_parameters():
+        assert th.equal(parameter, before[name]) or th.isnan(before[name]).any(), name
+        assert th.isfinite(parameter).all() or name == "mu_net.value_net.5.bias", name
+
+
 def test_loaded_replay_buffer_with_nan_observations_is_refused(tmp_path):
     model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
     model.learn(70)
@@ -88,17 +100,6 @@ def test_loaded_replay_buffer_with_nan_observations_is_refused(tmp_path):
     model.save_replay_buffer(tmp_path / "buffer.pkl")
     fresh = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY)
     previous = fresh.replay_buffer
-    with pytest.raises(ValueError, match="buffer.pkl holds NaN or inf observations"):
+    with pytest.raises(ValueError, match=r"buffer.pkl holds NaN or inf observations"):
         fresh.load_replay_buffer(tmp_path / "buffer.pkl")
     assert fresh.replay_buffer is previous
-
-
-def test_buffer_without_first_observations_is_refused_by_p0(tmp_path):
-    data_model = SEMDICE("MlpPolicy", "Pendulum-v1", initial_state="data", **TINY)
-    data_model.learn(70)
-    data_model.save_replay_buffer(tmp_path / "buffer.pkl")
-    p0_model = SEMDICE("MlpPolicy", "Pendulum-v1", initial_state="p0", **TINY)
-    previous = p0_model.replay_buffer
-    with pytest.raises(ValueError, match="without the episodes' first observations"):
-        p0_model.load_replay_buffer(tmp_path / "buffer.pkl")
-    assert p0_model.replay_buffer is previous

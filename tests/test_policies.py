@@ -1,6 +1,7 @@
 """
-The fused Q ensemble (issue 16): SEMDICE's update gives the losses and gradients of SB3's separate
-ContinuousCritic heads, its heads map exactly onto SB3's, and models saved with SB3's critic load.
+The policy's networks: the Q ensemble gives the losses and gradients of SB3's separate ContinuousCritic heads in
+SEMDICE's update and its heads map exactly onto SB3's (and onto SAC's in the hand-off); the actor's fixed std,
+its in-place ReLUs, the fused Adam kernels and the training-mode switch.
 """
 
 import copy
@@ -9,30 +10,17 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import EpisodeMarkerEnv
+from helpers import ARCH, FAST, TINY, EpisodeMarkerEnv
 from stable_baselines3 import SAC
 from stable_baselines3.common.policies import ContinuousCritic
-from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.finetune import make_finetune_model
-from sb3_semdice.semdice.dual import dual_terms
-from sb3_semdice.semdice.policies import EnsembleCritic
-from sb3_semdice.semdice.semdice import _concat_observations, _gradient_penalty
-
-ARCH = dict(net_arch=[16, 16], state_net_arch=[16, 16])
-FAST = dict(learning_starts=40, batch_size=32, seed=0)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+from sb3_semdice.semdice.dual import dual_terms, gradient_penalty
+from sb3_semdice.semdice.policies import EnsembleCritic, concat_observations
 
 
 class LinearExtractor(BaseFeaturesExtractor):
@@ -69,10 +57,10 @@ def _reference_update(model: SEMDICE, critic: ContinuousCritic, replay_data) -> 
     alpha, ent_coef = model._temperatures()
     obs, next_obs = replay_data.observations, replay_data.next_observations
     batch_size = replay_data.actions.shape[0]
-    density = model._log_density(obs)
+    density = model._log_density(model.policy.flat_observations(obs))
     p0 = model.initial_state == "p0"
     nu_inputs = [obs, next_obs] + ([replay_data.initial_observations] if p0 else [])
-    nu_values = model.nu_net(_concat_observations(*nu_inputs)).flatten()
+    nu_values = model.nu_net(concat_observations(*nu_inputs)).flatten()
     terms = dual_terms(
         nu=nu_values[:batch_size],
         next_nu=nu_values[batch_size : 2 * batch_size],
@@ -88,7 +76,9 @@ def _reference_update(model: SEMDICE, critic: ContinuousCritic, replay_data) -> 
     for weight, state_function in ((model.nu_grad_penalty, model.nu_net), (model.mu_grad_penalty, model.mu_net)):
         if weight > 0:
             features = state_function.extract_features(obs, state_function.features_extractor)
-            dual_loss = dual_loss + weight * _gradient_penalty(state_function, features, model.grad_penalty_threshold)
+            dual_loss = dual_loss + weight * gradient_penalty(
+                state_function.value_net, features, model.grad_penalty_threshold
+            )
     q_target = (terms["mu"] + terms["discounted_next_nu"]).detach().unsqueeze(1)
     q_loss = 0.5 * sum(F.mse_loss(q, q_target) for q in critic(obs, replay_data.actions))
     actions_pi, log_prob = model.actor.action_log_prob(obs)
@@ -183,89 +173,6 @@ def test_heads_compute_sb3_critics_q_values():
     assert not th.allclose(fused[0], fused[1])
 
 
-def _old_layout(state: dict[str, th.Tensor], prefix: str = "critic.") -> dict[str, th.Tensor]:
-    """A policy state dict as SEMDICE saved it with SB3's ContinuousCritic: ``critic.qf{i}.{2j}.weight`` [out, in]."""
-    old = {}
-    for key, value in state.items():
-        if not key.startswith(f"{prefix}layers."):
-            old[key] = value
-            continue
-        position, kind = key[len(f"{prefix}layers.") :].split(".")
-        for index, member in enumerate(value):
-            old[f"{prefix}qf{index}.{2 * int(position)}.{kind}"] = (
-                member.t().clone() if kind == "weight" else member[0].clone()
-            )
-    return old
-
-
-def _old_optimizer_layout(state_dict: dict, n_critics: int, n_layers: int) -> dict:
-    """A critic optimizer's state as SB3's ContinuousCritic parameters (per head per layer) had it."""
-    state = {}
-    for position in range(n_layers):
-        for kind in (0, 1):
-            for index in range(n_critics):
-                stats = state_dict["state"][2 * position + kind]
-                state[2 * (index * n_layers + position) + kind] = {
-                    name: value if value.dim() == 0 else (value[index].t() if kind == 0 else value[index, 0]).clone()
-                    for name, value in stats.items()
-                }
-    (group,) = state_dict["param_groups"]
-    return {"state": state, "param_groups": [{**group, "params": list(range(2 * n_critics * n_layers))}]}
-
-
-@pytest.mark.parametrize("n_critics", [1, 2])
-def test_model_saved_with_sb3_critic_loads(tmp_path, n_critics):
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "n_critics": n_critics}, **FAST)
-    model.learn(50)
-    model.save(tmp_path / "new.zip")
-    data, params, variables = load_from_zip_file(tmp_path / "new.zip")
-    n_layers = len(model.critic.layers)
-    params["policy"] = _old_layout(params["policy"])
-    params["critic.optimizer"] = _old_optimizer_layout(params["critic.optimizer"], n_critics, n_layers)
-    assert "critic.qf0.0.weight" in params["policy"] and "critic.layers.0.weight" not in params["policy"]
-    save_to_zip_file(tmp_path / "old.zip", data=data, params=params, pytorch_variables=variables)
-
-    loaded = SEMDICE.load(tmp_path / "old.zip")
-
-    for key, value in model.policy.state_dict().items():
-        th.testing.assert_close(loaded.policy.state_dict()[key], value, atol=0, rtol=0, msg=key)
-    saved, converted = model.critic.optimizer.state_dict(), loaded.critic.optimizer.state_dict()
-    assert converted["param_groups"] == saved["param_groups"]
-    assert converted["state"].keys() == saved["state"].keys()
-    for index, stats in saved["state"].items():
-        for name, value in stats.items():
-            th.testing.assert_close(converted["state"][index][name], value, atol=0, rtol=0)
-    # A model saved after the change loads as it was.
-    assert SEMDICE.load(tmp_path / "new.zip").critic.optimizer.state_dict()["param_groups"] == saved["param_groups"]
-
-
-@pytest.mark.parametrize("sb3_layout", [False, True])
-def test_model_saved_while_two_heads_were_the_default_loads_with_two(tmp_path, sb3_layout):
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "n_critics": 2}, **FAST).learn(50)
-    # Such a model's policy_kwargs never named n_critics: its two heads came from the default of the time.
-    del model.policy_kwargs["n_critics"]
-    model.save(tmp_path / "saved.zip")
-    if sb3_layout:
-        data, params, variables = load_from_zip_file(tmp_path / "saved.zip")
-        params["policy"] = _old_layout(params["policy"])
-        params["critic.optimizer"] = _old_optimizer_layout(params["critic.optimizer"], 2, len(model.critic.layers))
-        save_to_zip_file(tmp_path / "saved.zip", data=data, params=params, pytorch_variables=variables)
-    with open(tmp_path / "saved.zip", "rb") as file:
-        file.seek(0)
-        from_file = SEMDICE.load(file)
-    for loaded in (SEMDICE.load(tmp_path / "saved.zip"), from_file):
-        assert loaded.critic.n_critics == 2 and loaded.policy_kwargs["n_critics"] == 2
-        for key, value in model.policy.state_dict().items():
-            th.testing.assert_close(loaded.policy.state_dict()[key], value, atol=0, rtol=0, msg=key)
-    # policy_kwargs that name the head count are taken as they are.
-    assert (
-        SEMDICE.load(
-            tmp_path / "saved.zip", custom_objects={"policy_kwargs": {**ARCH, "n_critics": 2}}
-        ).critic.n_critics
-        == 2
-    )
-
-
 def test_one_q_head_is_the_default():
     assert SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, **FAST).critic.n_critics == 1
 
@@ -281,6 +188,20 @@ def test_copy_critic_fills_each_sac_head(n_critics):
         for key, value in q_network.state_dict().items():
             if not key.startswith(f"{len(q_network) - 1}."):  # the output layer stays fresh
                 th.testing.assert_close(value, source[key], atol=0, rtol=0)
+
+
+def test_actor_std_fixes_the_std_through_training_and_loading(tmp_path):
+    policy_kwargs = dict(TINY["policy_kwargs"], actor_std=0.2)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **{**TINY, "policy_kwargs": policy_kwargs}).learn(128)
+    observations = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (50, 3)), dtype=th.float32)
+    mean_before = model.actor.get_action_dist_params(observations)[0].detach()
+    model.learn(64, reset_num_timesteps=False)
+    mean, log_std, _ = model.actor.get_action_dist_params(observations)
+    th.testing.assert_close(log_std.exp(), th.full_like(log_std, 0.2))
+    assert not th.allclose(mean, mean_before)  # the mean still learns
+    model.save(tmp_path / "semdice.zip")
+    loaded = SEMDICE.load(tmp_path / "semdice.zip", device="cpu")
+    assert loaded.policy.actor_std == 0.2 and not loaded.actor.log_std.weight.requires_grad
 
 
 def test_adam_steps_with_fused_kernels_unless_told_otherwise():
