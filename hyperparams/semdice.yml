@@ -5,7 +5,7 @@
 # URLB, state-based: one configuration for walker, quadruped and jaco. Its estimator and actor settings are SEMDICE's
 # class defaults (ent_coef auto, a fixed actor std of 1.0 via actor_std "auto", knn_standardize, k = 6, one Q
 # head, alpha 0.5, soft chi^2), chosen on tuning seeds 100-105 by scripts/tune_semdice.py and the head count
-# comparison (README, "How the defaults were chosen"). Only the budget differs from the class defaults, and on purpose: it is the paper's GPU budget (2 M steps,
+# comparison (docs/benchmarks/defaults.rst). Only the budget differs from the class defaults, and on purpose: it is the paper's GPU budget (2 M steps,
 # batch 1024, lr 1e-4, one update every 2 env steps, 5 000 random warm-up steps), where the tuning ran at CPU scale
 # (batch 256, lr 3e-4). The authors' fixed std of 0.2 scored lowest of every tuning arm on every domain.
 urlb/walker-pretrain-v0: &urlb-pretrain

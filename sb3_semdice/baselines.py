@@ -1,5 +1,5 @@
 """
-Baselines for reward-free pre-training, run in the same harness as SEMDICE (README, "Evaluation protocol").
+Baselines for reward-free pre-training, run in the same harness as SEMDICE (docs/guide/evaluation.rst).
 
 * :class:`APT`: SB3 ``SAC`` on APT's particle-based intrinsic reward (Liu & Abbeel, 2021, as in URLB),
   r(s) = log(c + mean distance from s to its k nearest neighbours among the sampled batch),

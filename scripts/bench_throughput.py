@@ -25,7 +25,7 @@ both alike; every table gives the median and the per-round range. Every buffer h
 expected share of distinct rows in a batch (drawn with replacement), since SEMDICE's k-NN
 searches once per distinct state.
 
-    python scripts/bench_throughput.py --threads 1 --rounds 15 --steps 200 --curve-rounds 5   # the README's figures
+    python scripts/bench_throughput.py --threads 1 --rounds 15 --steps 200 --curve-rounds 5   # the published figures
     python scripts/bench_throughput.py --quick   # tiny sizes, written to the temp folder: does it run?
     # URLB scale on a GPU: both at hidden 256, then SAC's URLB size [1024, 1024] beside it
     python scripts/bench_throughput.py --device cuda --measure env-steps cost-curve breakdown --batch-sizes 1024 \

@@ -1,7 +1,7 @@
 """
 Choose SEMDICE's class defaults on tuning seeds, apart from the seeds that ``benchmark_urlb.py`` reports.
 
-The protocol (README, "How the defaults were chosen"):
+The protocol (docs/benchmarks/defaults.rst):
 
 1. **Seeds.** Every tuning run uses the seeds ``--seeds`` (100, 101, 102). The benchmark reports seeds 0-2, which no
    choice here looks at: this script refuses them.

@@ -1,10 +1,10 @@
 """
 Choose the warm start's anchor and critic warm-up on a tuning seed, apart from the seeds ``finetune_study.py`` reports.
 
-The protocol is :mod:`sb3_semdice.experiments.finetuning_tuning`'s (README, "How the warm start's defaults were
-chosen"): the fine-tuning study's ``warm`` arm on walker stand, walk and flip, at the study's budget, once per variant
-of ``VARIANTS``, each scored by the area under its return curve divided by the step-0 return; the highest score is
-chosen. The tuning seeds (``--seeds``, 100) are never the study's reported seeds 0-2.
+The protocol is :mod:`sb3_semdice.experiments.finetuning_tuning`'s (docs/benchmarks/finetune.rst, "How the warm
+start's defaults were chosen"): the fine-tuning study's ``warm`` arm on walker stand, walk and flip, at the study's
+budget, once per variant of ``VARIANTS``, each scored by the area under its return curve divided by the step-0
+return; the highest score is chosen. The tuning seeds (``--seeds``, 100) are never the study's reported seeds 0-2.
 
 Outputs: ``--output`` (JSON: the protocol, each variant's WarmStart, normalised curves, score, worst and final ratio,
 and the choice), ``--plot`` (PNG: the normalised curves per task) and a table on stdout. The runs are cached per

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+
+from sb3_semdice import SEMDICE
 
 
 class EpisodeMarkerEnv(gym.Env):
@@ -55,17 +62,56 @@ class EpisodeMarkerEnv(gym.Env):
         return self._obs(), reward, ended and not self.truncate, ended and self.truncate, {}
 
 
+class Settings(Mapping[str, Any]):
+    """
+    Keyword arguments shared by many tests, handed out as fresh copies: SB3 writes into the ``policy_kwargs`` dict
+    it is given (``use_sde``), which would otherwise leak from one test into the next.
+    """
+
+    def __init__(self, **values: Any) -> None:
+        self._values = values
+
+    def __getitem__(self, key: str) -> Any:
+        return copy.deepcopy(self._values[key])
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+
 # The model most tests build: updates from step 64 on, on batches of 32, with small networks, seeded.
-TINY = dict(learning_starts=64, batch_size=32, policy_kwargs=dict(net_arch=[32, 32], state_net_arch=[32, 32]), seed=0)
+TINY = Settings(
+    learning_starts=64, batch_size=32, policy_kwargs=dict(net_arch=[32, 32], state_net_arch=[32, 32]), seed=0
+)
 # Smaller still, unseeded and with a small buffer: for tests that build a model to refuse an argument or save it.
-MINIMAL = dict(
+MINIMAL = Settings(
     learning_starts=64, batch_size=32, buffer_size=1000, policy_kwargs=dict(net_arch=[8], state_net_arch=[8])
 )
 # The networks and run of the tests that compare the Q ensemble with SB3's critic and its saved layout.
-ARCH = dict(net_arch=[16, 16], state_net_arch=[16, 16])
-FAST = dict(learning_starts=40, batch_size=32, seed=0)
+ARCH = Settings(net_arch=[16, 16], state_net_arch=[16, 16])
+FAST = Settings(learning_starts=40, batch_size=32, seed=0)
 
 
 def policy_parameters(model) -> th.Tensor:
     """Every parameter of the model's policy, flattened into one tensor."""
     return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+
+# The fine-tuning tests' settings, and a SEMDICE model trained a little to fine-tune from.
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_ARCH = [32, 32]
+FINETUNE_FAST = Settings(learning_starts=50, batch_size=32)
+
+
+def small(**extra) -> dict:
+    """Fresh policy kwargs each time: SB3 writes into the dict it is given (``use_sde`` for SAC)."""
+    return {"net_arch": SMALL_ARCH, **extra}
+
+
+def pretrained_semdice() -> SEMDICE:
+    """A SEMDICE model on Pendulum-v1, trained a little, so that its networks are no longer at their initialisation."""
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(state_net_arch=[32]), seed=0, **FINETUNE_FAST)
+    return model.learn(200)

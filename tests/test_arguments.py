@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 from gymnasium import spaces
-from helpers import MINIMAL, TINY, EpisodeMarkerEnv
 from stable_baselines3.common.buffers import NStepReplayBuffer
 
 from sb3_semdice import SEMDICE
+from tests.helpers import MINIMAL, TINY, EpisodeMarkerEnv
 
 ENV = "Pendulum-v1"
 

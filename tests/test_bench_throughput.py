@@ -1,5 +1,5 @@
 """The throughput benchmark (sb3_semdice.experiments.throughput), and scripts/bench_throughput.py at its --quick
-sizes: every measurement runs and reports what the README's tables read."""
+sizes: every measurement runs and reports what the throughput page's tables read."""
 
 import json
 import runpy

@@ -3,12 +3,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from gymnasium import spaces
-from helpers import EpisodeMarkerEnv
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_semdice import SEMDICE, DICEReplayBuffer, DictDICEReplayBuffer
 from sb3_semdice.common.buffers import DICEReplayBufferSamples, DictDICEReplayBufferSamples, held_nbytes
+from tests.helpers import EpisodeMarkerEnv
 
 # The buffers are filled without updates on purpose.
 pytestmark = pytest.mark.filterwarnings("ignore:total_timesteps=.*before any update")

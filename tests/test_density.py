@@ -3,7 +3,6 @@ import math
 import numpy as np
 import pytest
 import torch as th
-from helpers import TINY
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.common.density import (
@@ -18,6 +17,7 @@ from sb3_semdice.common.density import (
     kozachenko_leonenko_entropy,
     log_unit_ball_volume,
 )
+from tests.helpers import TINY
 
 
 def test_knn_distances_match_brute_force():

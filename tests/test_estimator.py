@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import TINY
 from torch import nn
 
 from sb3_semdice import SEMDICE
@@ -23,6 +22,7 @@ from sb3_semdice.common.density import (
 )
 from sb3_semdice.semdice.dual import LogDensity
 from sb3_semdice.tabular import TabularMDP, dual_value, semdice
+from tests.helpers import TINY
 
 # A 3-state, 2-action MDP with deterministic transitions, and data whose frequencies are multiples
 # of 1/24, so that a batch of 24 transitions holds each (s, a, s') exactly as often as d_D says.

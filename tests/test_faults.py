@@ -7,9 +7,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from helpers import TINY
 
 from sb3_semdice import SEMDICE
+from tests.helpers import TINY
 
 
 class NaNAtStep(gym.Wrapper):

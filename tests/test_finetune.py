@@ -24,7 +24,7 @@ from sb3_semdice.finetune import (
     main,
     make_finetune_model,
 )
-from tests.finetune_helpers import FAST, SMALL_ARCH, pretrained_semdice, small
+from tests.helpers import FINETUNE_FAST, SMALL_ARCH, pretrained_semdice, small
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -190,7 +190,9 @@ def test_only_sac_and_td3_are_handed_off(semdice):
 @pytest.mark.parametrize("algo", ["sac", "td3"])
 def test_training_continues_after_hand_off(semdice, semdice_zip, algo):
     # The plain hand-off: the warm start's critic warm-up would hold the actor still for longer than this run.
-    model = make_finetune_model(algo, "Pendulum-v1", semdice_zip, copy_critic=True, seed=0, warm_start=False, **FAST)
+    model = make_finetune_model(
+        algo, "Pendulum-v1", semdice_zip, copy_critic=True, seed=0, warm_start=False, **FINETUNE_FAST
+    )
     assert model.actor.net_arch == SMALL_ARCH
     _assert_optimizer_holds(model.actor.optimizer, model.actor)
     copied = [parameter.detach().clone() for parameter in model.actor.parameters()]
@@ -203,7 +205,7 @@ def test_training_continues_after_hand_off(semdice, semdice_zip, algo):
 
 
 def test_hand_off_into_a_trained_model_resets_its_actor_optimizer(semdice):
-    model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=small(), seed=1, **FAST).learn(100)
+    model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=small(), seed=1, **FINETUNE_FAST).learn(100)
     assert model.actor.optimizer.state and model.critic.optimizer.state
 
     init_from_semdice(model, semdice)
@@ -240,14 +242,16 @@ def test_dict_observations(tmp_path):
     import shimmy  # noqa: F401  (registers the dm_control/... ids)
 
     env = gym.make("dm_control/walker-walk-v0")
-    semdice = SEMDICE("MultiInputPolicy", env, policy_kwargs=small(state_net_arch=[32]), seed=0, **FAST).learn(100)
+    semdice = SEMDICE("MultiInputPolicy", env, policy_kwargs=small(state_net_arch=[32]), seed=0, **FINETUNE_FAST).learn(
+        100
+    )
     observations = _sample(env.observation_space)
     # SB3's own Dict extractor flattens each entry with nn.Flatten, which breaks on walker's scalar height.
     message = r"features_extractor_class differs: SEMDICE's is FlattenDictExtractor, the SAC model's CombinedExtractor"
     with pytest.raises(ValueError, match=message):
         init_from_semdice(SAC("MultiInputPolicy", env, policy_kwargs=small()), semdice)
 
-    model = make_finetune_model("sac", env, semdice, seed=1, **FAST)
+    model = make_finetune_model("sac", env, semdice, seed=1, **FINETUNE_FAST)
 
     assert isinstance(model.actor.features_extractor, FlattenDictExtractor)
     _assert_same_sac_actor(model, semdice, observations)
@@ -255,9 +259,13 @@ def test_dict_observations(tmp_path):
 
 
 def test_fixed_actor_std_is_handed_to_sac_exactly_and_sac_then_learns_it(tmp_path):
-    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.2), seed=0, **FAST).learn(150)
+    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.2), seed=0, **FINETUNE_FAST).learn(
+        150
+    )
     semdice.save(tmp_path / "fixed_std.zip")
-    model = make_finetune_model("sac", "Pendulum-v1", tmp_path / "fixed_std.zip", seed=0, warm_start=False, **FAST)
+    model = make_finetune_model(
+        "sac", "Pendulum-v1", tmp_path / "fixed_std.zip", seed=0, warm_start=False, **FINETUNE_FAST
+    )
     observations = _sample(semdice.observation_space)
     _assert_same_sac_actor(model, semdice, observations)
     assert model.actor.log_std.weight.requires_grad
@@ -270,7 +278,9 @@ BARE = dict(critic_warmup_steps=0, anchor=None, match_exploration=False)
 
 
 def _warm_model(semdice, algo, warm_start: WarmStart, **kwargs):
-    return make_finetune_model(algo, "Pendulum-v1", semdice, seed=0, warm_start=warm_start, **{**FAST, **kwargs})
+    return make_finetune_model(
+        algo, "Pendulum-v1", semdice, seed=0, warm_start=warm_start, **{**FINETUNE_FAST, **kwargs}
+    )
 
 
 def _forbid_uniform_sampling(model, monkeypatch):
@@ -288,13 +298,13 @@ def _buffer(model):
 def test_warm_up_actions_come_from_the_pretrained_td3_mean_plus_noise(semdice, monkeypatch):
     model = _warm_model(semdice, "td3", WarmStart(**BARE))
     _forbid_uniform_sampling(model, monkeypatch)
-    model.learn(FAST["learning_starts"])
+    model.learn(FINETUNE_FAST["learning_starts"])
     observations, actions = _buffer(model)
     np.testing.assert_allclose(actions, _deterministic_actions(semdice, observations) / 2.0, atol=1e-6, rtol=0)
 
     noise = NormalActionNoise(np.zeros(1), np.full(1, 0.1))
     noisy = _warm_model(semdice, "td3", WarmStart(**BARE), action_noise=noise)
-    noisy.learn(FAST["learning_starts"])
+    noisy.learn(FINETUNE_FAST["learning_starts"])
     observations, actions = _buffer(noisy)
     offsets = actions - _deterministic_actions(semdice, observations) / 2.0
     assert 0.05 < offsets.std() < 0.2
@@ -302,15 +312,15 @@ def test_warm_up_actions_come_from_the_pretrained_td3_mean_plus_noise(semdice, m
 
 def test_warm_up_actions_are_sampled_from_the_pretrained_sac_actor(monkeypatch):
     # A fixed std of 0.01: the pre-trained policy's samples lie close to its mean, uniform ones would not.
-    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.01), seed=0, **FAST)
+    semdice = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(actor_std=0.01), seed=0, **FINETUNE_FAST)
     model = _warm_model(semdice, "sac", WarmStart(**BARE))
     _forbid_uniform_sampling(model, monkeypatch)
-    model.learn(FAST["learning_starts"])
+    model.learn(FINETUNE_FAST["learning_starts"])
     observations, actions = _buffer(model)
     offsets = actions - _deterministic_actions(semdice, observations) / 2.0
     assert np.abs(offsets).max() < 0.05 and offsets.std() > 0
 
-    plain = make_finetune_model("sac", "Pendulum-v1", semdice, seed=0, warm_start=False, **FAST)
+    plain = make_finetune_model("sac", "Pendulum-v1", semdice, seed=0, warm_start=False, **FINETUNE_FAST)
     _forbid_uniform_sampling(plain, monkeypatch)
     with pytest.raises(AssertionError, match="action space's sampler"):
         plain.learn(10)
@@ -324,7 +334,7 @@ def test_actor_is_bit_identical_through_the_critic_only_phase(semdice, algo):
     actor = {key: value.clone() for key, value in model.actor.state_dict().items()}
     critic = {key: value.clone() for key, value in model.critic.state_dict().items()}
 
-    model.learn(FAST["learning_starts"] + critic_steps)
+    model.learn(FINETUNE_FAST["learning_starts"] + critic_steps)
 
     assert model._n_updates == critic_steps and model.warm_start_phase == "critic_only"
     assert model.logger.name_to_value["train/phase"] == "critic_only"
@@ -351,7 +361,7 @@ def test_anchor_is_applied_logged_and_decays(semdice, algo, anchor):
         critic_warmup_steps=0, anchor=anchor, anchor_weight=2.0, anchor_steps=40, actor_lr_ramp_steps=8
     )
     model = _warm_model(semdice, algo, warm_start, learning_rate=1e-2)
-    model.learn(FAST["learning_starts"] + 10)
+    model.learn(FINETUNE_FAST["learning_starts"] + 10)
     values = model.logger.name_to_value
     assert model._actor_updates == (10 if algo == "sac" else 5)
     assert values["train/anchor_weight"] == warm_start.anchor_weight_at(model._actor_updates - 1)
@@ -368,7 +378,7 @@ def test_anchor_keeps_the_actor_closer_to_the_pretrained_one(semdice):
         anchor = "mean" if anchor_weight > 0 else None
         warm_start = WarmStart(critic_warmup_steps=0, anchor=anchor, anchor_weight=anchor_weight, anchor_steps=1000)
         model = _warm_model(semdice, "sac", warm_start, learning_rate=1e-2)
-        model.learn(FAST["learning_starts"] + 60)
+        model.learn(FINETUNE_FAST["learning_starts"] + 60)
         return model.logger.name_to_value["train/anchor_distance"]
 
     assert distance_after_training(100.0) < 0.5 * distance_after_training(0.0)
@@ -378,7 +388,7 @@ def test_anchor_keeps_the_actor_closer_to_the_pretrained_one(semdice):
 def test_saved_warm_start_model_loads_with_the_base_class(semdice, tmp_path, algo, warm_class, base):
     model = _warm_model(semdice, algo, WarmStart(critic_warmup_steps=10))
     assert type(model) is warm_class
-    model.learn(FAST["learning_starts"] + 20)
+    model.learn(FINETUNE_FAST["learning_starts"] + 20)
     model.save(tmp_path / "model.zip")
 
     loaded = base.load(tmp_path / "model.zip")
@@ -420,14 +430,14 @@ def test_warm_start_needing_the_pretrained_model_is_refused_without_it(semdice):
 
 def test_exploration_matches_the_pretrained_actor(semdice):
     sac = _warm_model(semdice, "sac", WarmStart(critic_warmup_steps=5, anchor=None))
-    sac.learn(FAST["learning_starts"] + 1)
+    sac.learn(FINETUNE_FAST["learning_starts"] + 1)
     observations = sac.replay_buffer.sample(2000).observations
     with th.no_grad():
         entropy = -semdice.actor.action_log_prob(observations)[1].mean().item()
     assert sac.target_entropy == pytest.approx(entropy, abs=0.15) and sac.target_entropy != -1.0
 
     td3 = _warm_model(semdice, "td3", WarmStart(critic_warmup_steps=5, anchor=None))
-    td3.learn(FAST["learning_starts"] + 1)
+    td3.learn(FINETUNE_FAST["learning_starts"] + 1)
     with th.no_grad():
         samples = th.stack([semdice.actor(observations) for _ in range(20)])
     np.testing.assert_allclose(td3.action_noise._sigma, samples.std(dim=0).pow(2).mean(dim=0).sqrt().numpy(), rtol=0.15)

@@ -16,7 +16,7 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 
 from sb3_semdice.finetune import WarmStart, algorithm_kwargs, main, read_hyperparams
 from sb3_semdice.finetune.hyperparams import hyperparams_folder, shipped_conf_file
-from tests.finetune_helpers import ROOT, SMALL_ARCH, pretrained_semdice
+from tests.helpers import ROOT, SMALL_ARCH, pretrained_semdice
 
 
 @pytest.fixture(scope="module")

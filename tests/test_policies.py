@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers import ARCH, FAST, TINY, EpisodeMarkerEnv
 from stable_baselines3 import SAC
 from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -21,6 +20,7 @@ from sb3_semdice import SEMDICE
 from sb3_semdice.finetune import make_finetune_model
 from sb3_semdice.semdice.dual import dual_terms, gradient_penalty
 from sb3_semdice.semdice.policies import EnsembleCritic, concat_observations
+from tests.helpers import ARCH, FAST, TINY, EpisodeMarkerEnv
 
 
 class LinearExtractor(BaseFeaturesExtractor):
@@ -174,7 +174,7 @@ def test_heads_compute_sb3_critics_q_values():
 
 
 def test_one_q_head_is_the_default():
-    assert SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, **FAST).critic.n_critics == 1
+    assert SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(ARCH), **FAST).critic.n_critics == 1
 
 
 @pytest.mark.parametrize("n_critics", [1, 2, 3])
@@ -205,7 +205,7 @@ def test_actor_std_fixes_the_std_through_training_and_loading(tmp_path):
 
 
 def test_adam_steps_with_fused_kernels_unless_told_otherwise():
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, **FAST)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(ARCH), **FAST)
     for optimizer in (model.actor.optimizer, model.critic.optimizer, model.policy.dual_optimizer):
         assert optimizer.defaults["fused"] is True  # torch >= 2.4, as CI's
     chosen = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs={**ARCH, "optimizer_kwargs": {"foreach": False}}, **FAST)
@@ -239,7 +239,7 @@ def test_set_training_mode_sets_every_module_as_train_does():
 
 @pytest.mark.parametrize("use_sde", [False, True])
 def test_actor_relus_in_place_give_the_values_and_gradients_of_sb3s(use_sde):
-    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=ARCH, use_sde=use_sde, **FAST)
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(ARCH), use_sde=use_sde, **FAST)
     model.learn(60)
     relus = [module for module in model.actor.latent_pi if isinstance(module, nn.ReLU)]
     assert len(relus) == 2 and all(relu.inplace for relu in relus)

@@ -10,10 +10,10 @@ import hashlib
 import gymnasium as gym
 import pytest
 import torch as th
-from helpers import TINY, policy_parameters
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
 from sb3_semdice import SEMDICE
+from tests.helpers import TINY, policy_parameters
 
 # Recorded with torch 2.13.0 on a CPU, one thread; other builds may round differently.
 DIGESTS = {

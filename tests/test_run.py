@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import shimmy
 import torch as th
-from helpers import TINY, policy_parameters
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_semdice import SEMDICE
+from tests.helpers import TINY, policy_parameters
 
 gym.register_envs(shimmy)
 

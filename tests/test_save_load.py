@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from helpers import ARCH, FAST, MINIMAL, TINY, policy_parameters
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 
 from sb3_semdice import SEMDICE
+from tests.helpers import ARCH, FAST, MINIMAL, TINY, policy_parameters
 
 ENV = "Pendulum-v1"
 

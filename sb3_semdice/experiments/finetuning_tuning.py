@@ -1,6 +1,6 @@
 """
 The choice of the warm start's anchor and critic warm-up, on a tuning seed apart from the seeds that the fine-tuning
-study reports (README, "How the warm start's defaults were chosen"):
+study reports (docs/benchmarks/finetune.rst, "How the warm start's defaults were chosen"):
 
 1. **Seeds.** Tuning seeds (100), each with walker pre-trained on the same seed (``benchmark_urlb.py --domains walker
    --seeds 100 --methods semdice --save-models runs/urlb_pretrain_models``). The study reports seeds 0-2

@@ -41,7 +41,7 @@ from sb3_semdice.common.buffers import held_nbytes
 
 ALGORITHMS: dict[str, type[SAC] | type[SEMDICE]] = {"SAC": SAC, "SEMDICE": SEMDICE}
 # The env-steps measurement also times SEMDICE with SAC's twin Q heads, the default before one head was chosen
-# (its Q target never bootstraps on Q), so the README can say what the second head would cost.
+# (its Q target never bootstraps on Q), so that the benchmark can say what the second head would cost.
 TWIN_Q_HEADS = "SEMDICE n_critics=2"
 ENV_STEP_ARMS = (*ALGORITHMS, TWIN_Q_HEADS)
 # The steps of SEMDICE._update the breakdown times, by the method that runs each; the optimizer steps are timed apart.

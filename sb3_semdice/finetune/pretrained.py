@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from stable_baselines3 import DDPG, SAC, TD3
 
@@ -55,7 +56,7 @@ def load_semdice(pretrained: SEMDICE | str | os.PathLike) -> SEMDICE:
     # SEMDICE.load checks the file; the hand-off needs the networks only: a one-transition buffer saves
     # allocating the pre-training one.
     with _pretrained_advice():
-        return SEMDICE.load(pretrained, device="cpu", custom_objects={"buffer_size": 1})
+        return SEMDICE.load(Path(pretrained), device="cpu", custom_objects={"buffer_size": 1})
 
 
 def resolve_algo(algo: str | type[SAC] | type[TD3]) -> type[SAC] | type[TD3]:

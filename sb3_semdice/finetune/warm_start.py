@@ -35,7 +35,7 @@ class WarmStart:
     instead of replacing the pre-trained actor with what a fresh critic's first noisy gradients say.
     The defaults were chosen on tuning seed 100, apart from the fine-tuning study's reported seeds: the anchor's
     weight and decay by ``scripts/tune_warm_start.py``, which elements are on by the ablation block of
-    ``scripts/finetune_study.py`` (README, "How the warm start's defaults were chosen").
+    ``scripts/finetune_study.py`` (docs/benchmarks/finetune.rst, "How the warm start's defaults were chosen").
 
     :param policy_warmup: collect the first ``learning_starts`` env steps (SB3's warm-up, with no updates)
         with the pre-trained policy instead of SB3's uniform random actions: SAC samples its actor,

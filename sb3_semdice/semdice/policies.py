@@ -234,7 +234,7 @@ def _fused_adam_on_cpu() -> bool:
     return True
 
 
-# The fixed actor std of the default "auto" (scripts/tune_semdice.py, README "How the defaults were chosen").
+# The fixed actor std of the default "auto" (scripts/tune_semdice.py, docs/benchmarks/defaults.rst).
 DEFAULT_ACTOR_STD = 1.0
 # The hidden layers of SB3's SACPolicy without a net_arch (SEMDICE's actor and Q heads), and of nu and mu by default.
 DEFAULT_NET_ARCH = (256, 256)
@@ -252,7 +252,7 @@ class SEMDICEPolicy(SACPolicy):
 
     :param n_critics: Number of Q heads (default 1). SEMDICE's Q target mu(s) + gamma nu(s') never
         bootstraps on Q, so SAC's twin-Q minimum has no overestimation to guard against here: on the
-        tuning seeds one head scored as well as two (README, "How the defaults were chosen") and
+        tuning seeds one head scored as well as two (docs/benchmarks/defaults.rst) and
         trains 13-22 % faster. The hand-off fills both of SAC's heads from it.
     :param state_net_arch: Hidden layer sizes of ``nu_net`` and ``mu_net`` (default ``[256, 256]``,
         the paper's shape).

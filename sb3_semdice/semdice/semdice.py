@@ -77,7 +77,7 @@ class SEMDICE(OffPolicyAlgorithm):
         pi* ∝ pi_D w, and the actor's loss is the information projection onto it, E_pi[log pi - log w - log pi_D];
         for a uniform behaviour policy pi_D that is ``ent_coef=1``. ``"auto"`` (``"auto_<init>"``), the default,
         tunes it to ``target_entropy`` as SAC does: it scored higher on URLB's tuning seeds
-        (``scripts/tune_semdice.py``; README, "How the defaults were chosen").
+        (``scripts/tune_semdice.py``; docs/benchmarks/defaults.rst).
     :param target_entropy: Target policy entropy for ``ent_coef="auto"``; ``"auto"`` is -dim(A).
     :param nu_grad_penalty: Weight of a gradient penalty on nu (0 disables it).
     :param mu_grad_penalty: Weight of a gradient penalty on mu (0 disables it).
