@@ -9,7 +9,7 @@ import pytest
 import torch as th
 
 from sb3_semdice import SEMDICE
-from tests.helpers import TINY
+from tests.helpers import TINY, policy_parameters
 
 
 class NaNAtStep(gym.Wrapper):
@@ -103,3 +103,38 @@ def test_loaded_replay_buffer_with_nan_observations_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"buffer.pkl holds NaN or inf observations"):
         fresh.load_replay_buffer(tmp_path / "buffer.pkl")
     assert fresh.replay_buffer is previous
+
+
+@pytest.mark.parametrize(
+    ("rate", "error", "message"),
+    [
+        (float("nan"), ValueError, "gave nan at progress_remaining=0.6.*must be >= 0 and finite"),
+        (float("inf"), ValueError, "gave inf at progress_remaining=0.6"),
+        (-1e-3, ValueError, "gave -0.001 at progress_remaining=0.6"),
+        ("fast", TypeError, "gave 'fast' at progress_remaining=0.6.*must be a float"),
+    ],
+)
+def test_a_bad_learning_rate_from_the_schedule_changes_no_weight(rate, error, message):
+    # A schedule that goes wrong part-way through training (here, once the first learn ends).
+    went_wrong = []
+
+    def schedule(progress_remaining: float):
+        return rate if went_wrong else 3e-4
+
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **{**TINY, "learning_rate": schedule})
+    model.learn(70)
+    went_wrong.append(True)
+    model._current_progress_remaining = 0.6
+    before = [parameter.detach().clone() for parameter in model.policy.parameters()]
+    with pytest.raises(error, match=rf"learning_rate's schedule .*schedule.* {message}"):
+        model.train(gradient_steps=1, batch_size=32)
+    assert all(th.equal(parameter, old) for parameter, old in zip(model.policy.parameters(), before, strict=True))
+
+
+def test_a_bad_optimizer_setting_names_the_optimizer_and_changes_no_weight():
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **TINY).learn(70)
+    model.policy.dual_optimizer.param_groups[0]["eps"] = float("nan")
+    before = policy_parameters(model)
+    with pytest.raises(ValueError, match=r"nu and mu optimizer's param group\['eps'\] must be finite and >= 0"):
+        model.train(gradient_steps=1, batch_size=32)
+    assert th.equal(policy_parameters(model), before)

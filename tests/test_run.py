@@ -1,14 +1,18 @@
 """Learning: on each kind of env and VecEnv, with schedules, callbacks, gSDE and every logged diagnostic."""
 
+import contextlib
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import shimmy
 import torch as th
+from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.semdice import SEMDICEPolicy
 from tests.helpers import TINY, policy_parameters
 
 gym.register_envs(shimmy)
@@ -154,3 +158,28 @@ def test_learns_on_each_urlb_pretraining_id(domain):
     assert model._n_updates == 300 - TINY["learning_starts"]
     assert np.isfinite(model.logger.name_to_value["train/dual_loss"])
     assert np.all(model.replay_buffer.rewards[:300] == 0)  # the pre-training ids pay nothing
+
+
+class SmallPolicy(SEMDICEPolicy):
+    """A policy subclass, as SB3 users write them."""
+
+
+@pytest.mark.parametrize("algorithm", [SAC, SEMDICE])
+def test_code_written_for_sac_runs_with_semdice_in_its_place(tmp_path, algorithm):
+    # SB3's own tests build SAC with buffers smaller than its batch of 256, and catch AssertionError for spaces.
+    policy = SmallPolicy if algorithm is SEMDICE else "MlpPolicy"
+    warns = pytest.warns(UserWarning, match="buffer_size=100 is below batch_size=256")
+    with warns if algorithm is SEMDICE else contextlib.nullcontext():
+        model = algorithm(
+            policy, "Pendulum-v1", buffer_size=100, batch_size=256, learning_starts=50, policy_kwargs=dict(net_arch=[8])
+        )
+    model.learn(80)
+    model.save(tmp_path / "model")
+    loaded = algorithm.load(tmp_path / "model")
+    observation = np.zeros(3, dtype=np.float32)
+    assert loaded.predict(observation, deterministic=True)[0].shape == (1,)
+    np.testing.assert_array_equal(
+        loaded.predict(observation, deterministic=True)[0], model.predict(observation, deterministic=True)[0]
+    )
+    with pytest.raises(AssertionError):
+        algorithm("MlpPolicy", "CartPole-v1")

@@ -4,6 +4,10 @@ naming them, replay buffers that a model cannot learn from are refused, and mode
 per-head critic, two Q heads by default) load with their weights and optimizer state.
 """
 
+import copy
+import io
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -11,10 +15,12 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common import save_util
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.semdice import SEMDICEPolicy
 from tests.helpers import ARCH, FAST, MINIMAL, TINY, policy_parameters
 
 ENV = "Pendulum-v1"
@@ -180,3 +186,150 @@ def test_model_saved_while_two_heads_were_the_default_loads_with_two(tmp_path, s
         ).critic.n_critics
         == 2
     )
+
+
+class CustomPolicy(SEMDICEPolicy):
+    """A user's policy subclass, defined outside the package."""
+
+
+def test_model_with_a_custom_policy_class_saves_and_loads(tmp_path):
+    model = SEMDICE(CustomPolicy, ENV, **MINIMAL)
+    model.save(tmp_path / "custom")
+    loaded = SEMDICE.load(tmp_path / "custom")
+    assert type(loaded.policy) is CustomPolicy
+    assert th.equal(policy_parameters(model), policy_parameters(loaded))
+
+
+def test_save_names_the_file_as_sb3_does_and_writes_file_objects(tmp_path):
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    model.save(tmp_path / "model")
+    model.save(str(tmp_path / "model.v1"))
+    model.save_replay_buffer(tmp_path / "buffer")
+    buffer = io.BytesIO()
+    model.save(buffer)
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["buffer.pkl", "model.v1", "model.zip"]
+    buffer.seek(0)
+    assert isinstance(SEMDICE.load(buffer), SEMDICE)
+
+
+def _fail_midway(monkeypatch, module, name: str) -> None:
+    """Make the writer ``module.name`` write a few bytes of its file, then fail, as a full disk would."""
+
+    def write_then_fail(obj, file, *args, **kwargs):
+        file.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(module, name, write_then_fail)
+
+
+def test_a_failed_save_leaves_the_previous_model_file_intact(tmp_path, monkeypatch):
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    model.save(tmp_path / "model")
+    before = (tmp_path / "model.zip").read_bytes()
+    _fail_midway(monkeypatch, save_util.th, "save")
+    with pytest.raises(OSError, match="No space left"):
+        model.save(tmp_path / "model")
+    assert (tmp_path / "model.zip").read_bytes() == before
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["model.zip"]
+    monkeypatch.undo()
+    assert isinstance(SEMDICE.load(tmp_path / "model"), SEMDICE)
+
+
+def test_a_failed_save_replay_buffer_leaves_the_previous_file_intact(tmp_path, monkeypatch):
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL).learn(70)
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    before = (tmp_path / "buffer.pkl").read_bytes()
+    _fail_midway(monkeypatch, save_util.pickle, "dump")
+    with pytest.raises(OSError, match="No space left"):
+        model.save_replay_buffer(tmp_path / "buffer.pkl")
+    assert (tmp_path / "buffer.pkl").read_bytes() == before
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["buffer.pkl"]
+
+
+def test_a_save_stopped_by_the_file_size_limit_leaves_the_previous_file_intact(tmp_path):
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    model.save(tmp_path / "model.zip")
+    before = (tmp_path / "model.zip").read_bytes()
+    # A larger network, whose file exceeds the limit that the smaller one's fits in.
+    script = (
+        "import resource, signal, sys\n"
+        "from sb3_semdice import SEMDICE\n"
+        "model = SEMDICE('MlpPolicy', 'Pendulum-v1', buffer_size=100, batch_size=32, learning_starts=32,\n"
+        "                policy_kwargs=dict(net_arch=[256, 256], state_net_arch=[256, 256]))\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({2 * len(before)}, {2 * len(before)}))\n"
+        "model.save(sys.argv[1])\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script, str(tmp_path / "model.zip")], capture_output=True, text=True)
+    assert result.returncode != 0 and "File too large" in result.stderr
+    assert (tmp_path / "model.zip").read_bytes() == before
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["model.zip"]
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda params: params["policy"].pop("actor.mu.weight"), r"Missing key.*actor\.mu\.weight"),
+        (lambda params: params["policy"].update({"extra.weight": th.zeros(1)}), r"Unexpected key.*extra\.weight"),
+        (
+            lambda params: params["policy"].update({"actor.mu.weight": th.zeros(3, 3)}),
+            r"size mismatch for actor\.mu\.weight",
+        ),
+        (
+            lambda params: params["policy"]["nu_net.value_net.0.weight"].fill_(float("nan")),
+            r"NaN or inf in policy\['nu_net\.value_net\.0\.weight'\]",
+        ),
+        (lambda params: params.pop("critic.optimizer"), "Names of parameters do not match"),
+    ],
+    ids=["missing key", "unexpected key", "shape", "nan", "missing optimizer"],
+)
+def test_set_parameters_names_the_key_and_leaves_the_model_unchanged(edit, message):
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    other = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    params = other.get_parameters()
+    edit(params)
+    before = copy.deepcopy(model.get_parameters())
+    with pytest.raises(ValueError, match=message):
+        model.set_parameters(params)
+    after = model.get_parameters()
+    assert after.keys() == before.keys()
+    for key, value in before["policy"].items():
+        assert th.equal(after["policy"][key], value), key
+    assert after["critic.optimizer"] == before["critic.optimizer"]
+
+
+def test_set_parameters_from_a_zip_names_the_file(tmp_path):
+    SEMDICE("MlpPolicy", ENV, **{**MINIMAL, "policy_kwargs": dict(net_arch=[16], state_net_arch=[8])}).save(
+        tmp_path / "wider.zip"
+    )
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    before = policy_parameters(model)
+    with pytest.raises(ValueError, match=r"(?s)wider\.zip.*do not fit this model.*size mismatch for actor"):
+        model.set_parameters(str(tmp_path / "wider.zip"))
+    assert th.equal(policy_parameters(model), before)
+
+
+@pytest.mark.parametrize(
+    ("env", "n_envs", "message"),
+    [
+        ("MountainCarContinuous-v0", 1, "replay buffer of observation space Box.*but this model's observation space"),
+        (ENV, 2, "replay buffer of 2 envs, but this model steps 1"),
+    ],
+)
+def test_replay_buffer_of_another_env_is_refused(tmp_path, env, n_envs, message):
+    other = SEMDICE("MlpPolicy", make_vec_env(env, n_envs=n_envs), **MINIMAL)
+    other.save_replay_buffer(tmp_path / "buffer.pkl")
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    previous = model.replay_buffer
+    with pytest.raises(ValueError, match=rf"buffer\.pkl holds a {message}"):
+        model.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert model.replay_buffer is previous
+
+
+def test_a_pickle_that_is_no_replay_buffer_leaves_the_buffer_in_place(tmp_path):
+    save_util.save_to_pkl(tmp_path / "not_a_buffer.pkl", {"observations": []})
+    model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
+    previous = model.replay_buffer
+    with pytest.raises(AssertionError, match="must inherit from ReplayBuffer"):
+        model.load_replay_buffer(tmp_path / "not_a_buffer.pkl")
+    assert model.replay_buffer is previous

@@ -1,19 +1,25 @@
 """
-The checks of the arguments of SEMDICE, of its policy and of ``learn``. Each runs once, as early as its argument can
-be read, and names the argument and the fix where torch or SB3 would fail later, deeper, with a message about
-something else; the warnings say when a run would learn from mostly repeated transitions, or not at all.
+The checks of the arguments of SEMDICE, of its policy and of ``learn``. SEMDICE checks the arguments it builds from
+when it builds the model (:func:`check_model_arguments`): a new model's, and a loaded one's, which ``load`` takes from
+the file and its keyword overrides; the few that SB3's constructor reads itself are checked before it runs. Each
+check names the argument and the fix where torch or SB3 would fail later, deeper, with a message about something
+else, or silently learn nothing; the warnings say when a run would learn from mostly repeated transitions, or not at
+all.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common import buffers as sb3_buffers
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import FlattenExtractor
 
@@ -21,6 +27,10 @@ from sb3_semdice.common.buffers import _EpisodeStartTracker
 from sb3_semdice.common.divergences import get_f_divergence
 from sb3_semdice.common.torch_layers import FlattenDictExtractor
 from sb3_semdice.common.validation import is_int, is_real
+from sb3_semdice.semdice import faults
+
+if TYPE_CHECKING:
+    from sb3_semdice.semdice.semdice import SEMDICE
 
 INITIAL_STATE_MODES = ("data", "p0")
 KNN_DIM_MODES = ("observation", "intrinsic")
@@ -28,6 +38,16 @@ KNN_DIM_MODES = ("observation", "intrinsic")
 # SB3 >= 2.6 ships an n-step buffer; older versions have none to refuse.
 _N_STEP_BUFFERS = tuple(cls for cls in (getattr(sb3_buffers, "NStepReplayBuffer", None),) if cls is not None)
 _AUTO = "auto_"
+TRAIN_FREQ_UNITS = ("step", "episode")
+# numpy's seeding takes 32-bit seeds; SB3 seeds numpy, random and torch with the same one.
+_MAX_SEED = 2**32 - 1
+
+
+class UnsupportedSpaceError(ValueError, AssertionError):
+    """
+    An observation or action space SEMDICE cannot learn in. It is an ``AssertionError`` too, which is what SB3 raises
+    for an unsupported space, so that code written against SB3 catches it as before.
+    """
 
 
 def read_coefficient(value: float | str) -> tuple[bool, float]:
@@ -67,8 +87,7 @@ def check_estimators(initial_state: Any, knn_k: Any, knn_standardize: Any, knn_d
     if initial_state not in INITIAL_STATE_MODES:
         raise ValueError(f"initial_state={initial_state!r} is not one of {INITIAL_STATE_MODES}.")
     _check_int(knn_k, "knn_k", minimum=1)
-    if not isinstance(knn_standardize, (bool, np.bool_)):
-        raise TypeError(f"knn_standardize must be a bool, got {knn_standardize!r}.")
+    _check_bool(knn_standardize, "knn_standardize")
     if isinstance(knn_dim, str):
         if knn_dim not in KNN_DIM_MODES:
             raise ValueError(f"knn_dim={knn_dim!r} is not one of {KNN_DIM_MODES} or a positive int.")
@@ -79,10 +98,7 @@ def check_estimators(initial_state: Any, knn_k: Any, knn_standardize: Any, knn_d
 
 
 def check_batches(batch_size: Any, buffer_size: Any, learning_starts: Any, knn_k: int) -> None:
-    """
-    Refuse batches too small for the k-NN density, whose particle set each batch is, and buffers smaller than a
-    batch; warn where the first batches would mostly repeat the few transitions stored.
-    """
+    """Refuse batches too small for the k-NN density, whose particle set each batch is."""
     _check_int(batch_size, "batch_size", minimum=1)
     _check_int(buffer_size, "buffer_size", minimum=1)
     _check_int(learning_starts, "learning_starts", minimum=0)
@@ -91,10 +107,23 @@ def check_batches(batch_size: Any, buffer_size: Any, learning_starts: Any, knn_k
             f"batch_size={batch_size} must exceed knn_k={knn_k}: the k-NN density of each batch state needs "
             "knn_k other states in the batch. Raise batch_size or lower knn_k."
         )
+
+
+def warn_about_updates(model: SEMDICE) -> None:
+    """
+    Warn where the batches would mostly repeat the few transitions stored, for the first updates or all of them, and
+    where no update would ever run. For a new model, once its arguments passed :func:`check_model_arguments`.
+    """
+    batch_size, buffer_size, learning_starts = model.batch_size, model.buffer_size, model.learning_starts
     if buffer_size < batch_size:
-        raise ValueError(
-            f"buffer_size={buffer_size} is smaller than batch_size={batch_size}: every batch would repeat stored "
-            "transitions. Raise buffer_size or lower batch_size."
+        # SAC accepts such a buffer too: batches are drawn with replacement.
+        warnings.warn(
+            f"buffer_size={buffer_size} is below batch_size={batch_size}: every batch repeats stored transitions, "
+            f"with at most {buffer_size} distinct states in it. Copies of a state are masked out of its k-NN "
+            "neighbours, so the density stays defined, but it is estimated from fewer states. Raise buffer_size "
+            "above batch_size for batches of distinct transitions.",
+            UserWarning,
+            stacklevel=3,  # the caller of SEMDICE(...)
         )
     if learning_starts < batch_size:
         warnings.warn(
@@ -102,14 +131,113 @@ def check_batches(batch_size: Any, buffer_size: Any, learning_starts: Any, knn_k
             f"{batch_size} from fewer stored transitions, mostly repeats, on which the in-batch k-NN density "
             "degenerates. Set learning_starts >= batch_size.",
             UserWarning,
-            stacklevel=3,  # the caller of SEMDICE(...)
+            stacklevel=3,
+        )
+    if model.gradient_steps == 0:
+        # As in SAC, 0 is accepted: it collects transitions (e.g. a buffer to save) without training.
+        warnings.warn(
+            "gradient_steps=0: learn() collects transitions but never updates the model. Pass a positive int, or -1 "
+            "for as many gradient steps as env steps.",
+            UserWarning,
+            stacklevel=3,
         )
 
 
-def check_penalties(nu_grad_penalty: Any, mu_grad_penalty: Any) -> None:
-    """Refuse negative gradient penalties, which would reward steep state functions."""
-    if min(nu_grad_penalty, mu_grad_penalty) < 0:
-        raise ValueError("nu_grad_penalty and mu_grad_penalty must be >= 0.")
+def check_penalties(nu_grad_penalty: Any, mu_grad_penalty: Any, grad_penalty_threshold: Any) -> None:
+    """Refuse gradient penalties that are negative (they would reward steep state functions) or not finite."""
+    for value, name in ((nu_grad_penalty, "nu_grad_penalty"), (mu_grad_penalty, "mu_grad_penalty")):
+        _check_real(value, name, fix="the weight of a gradient penalty, or 0 to disable it")
+        if value < 0:
+            raise ValueError(f"{name} must be >= 0 (0 disables the penalty), got {value}.")
+    _check_real(
+        grad_penalty_threshold, "grad_penalty_threshold", fix="the gradient norm above which the penalties apply"
+    )
+    if grad_penalty_threshold < 0:
+        raise ValueError(
+            f"grad_penalty_threshold must be >= 0, got {grad_penalty_threshold}: it is the gradient norm above which "
+            "the penalties apply (0 penalises every gradient)."
+        )
+
+
+def check_base_arguments(policy_kwargs: Any, verbose: Any, device: Any) -> None:
+    """Refuse the arguments that SB3's constructor reads before SEMDICE can check anything, where it fails unclearly."""
+    if not (policy_kwargs is None or isinstance(policy_kwargs, dict)):
+        raise TypeError(f"policy_kwargs must be a dict or None, got {policy_kwargs!r}.")
+    _check_int(verbose, "verbose", minimum=0)
+    if not isinstance(device, (str, th.device)):
+        raise TypeError(f"device must be a str or a torch.device, got {device!r}.")
+    if device != "auto":
+        try:
+            th.device(device)
+        except RuntimeError:
+            raise ValueError(
+                f"device={device!r} is not a torch device: pass 'auto', 'cpu', 'cuda', 'cuda:<index>' or another "
+                "device type of torch."
+            ) from None
+
+
+def check_model_arguments(model: SEMDICE) -> None:
+    """
+    Refuse what SEMDICE would build from badly, read from the model's attributes just before it is built: a new
+    model's arguments, or a loaded model's saved ones with ``load``'s keyword overrides.
+    """
+    check_coefficients(
+        model.f_divergence,
+        model.alpha,
+        model.ent_coef,
+        model.gamma,
+        model.target_divergence,
+        model.target_entropy,
+        model.min_alpha,
+    )
+    check_estimators(model.initial_state, model.knn_k, model.knn_standardize, model.knn_dim)
+    _check_positive(
+        model.knn_shift, "knn_shift", fix="the floor that keeps log r finite for repeated states, e.g. 1e-6"
+    )
+    check_batches(model.batch_size, model.buffer_size, model.learning_starts, model.knn_k)
+    check_penalties(model.nu_grad_penalty, model.mu_grad_penalty, model.grad_penalty_threshold)
+    check_replay_buffer(model.replay_buffer_class, model.replay_buffer_kwargs, model.initial_state)
+    check_schedule(model.learning_rate, model.train_freq, model.gradient_steps)
+    for name in ("use_sde", "use_sde_at_warmup", "optimize_memory_usage"):
+        _check_bool(getattr(model, name), name)
+    _check_int(model.sde_sample_freq, "sde_sample_freq", minimum=-1)
+    _check_int(model._stats_window_size, "stats_window_size", minimum=1)
+    _check_run_settings(model.seed, model.tensorboard_log, model.action_noise)
+
+
+def check_schedule(learning_rate: Any, train_freq: Any, gradient_steps: Any) -> None:
+    """Refuse a learning rate that is not a finite float > 0 (a schedule's, at the start), and update frequencies."""
+    if callable(learning_rate):
+        faults.check_learning_rate(learning_rate, 1.0)
+    else:
+        _check_positive(learning_rate, "learning_rate", fix="pass a float such as 3e-4, or a schedule of the progress")
+    frequency, unit = (
+        train_freq if isinstance(train_freq, (tuple, list)) and len(train_freq) == 2 else (train_freq, "step")
+    )
+    # A loaded model holds SB3's TrainFreq, whose unit is an Enum of these names.
+    if not (is_int(frequency) and frequency >= 1 and getattr(unit, "value", unit) in TRAIN_FREQ_UNITS):
+        raise ValueError(
+            "train_freq must be a positive int or (n, 'step'|'episode') with n >= 1, got "
+            f"{train_freq!r}: SEMDICE updates after every n env steps or episodes."
+        )
+    if not is_int(gradient_steps):
+        raise TypeError(f"gradient_steps must be an int, got {gradient_steps!r}.")
+    if gradient_steps < -1:
+        raise ValueError(
+            f"gradient_steps must be >= 1, or -1 for as many gradient steps as env steps, got {gradient_steps}."
+        )
+
+
+def _check_run_settings(seed: Any, tensorboard_log: Any, action_noise: Any) -> None:
+    if seed is not None and not (is_int(seed) and 0 <= seed <= _MAX_SEED):
+        raise TypeError(f"seed must be None or an int in [0, 2**32 - 1], got {seed!r}.")
+    if not (tensorboard_log is None or isinstance(tensorboard_log, (str, os.PathLike))):
+        raise TypeError(f"tensorboard_log must be a folder (a str or path) or None, got {tensorboard_log!r}.")
+    if not (action_noise is None or isinstance(action_noise, ActionNoise)):
+        raise TypeError(
+            "action_noise must be None or an ActionNoise (e.g. stable_baselines3.common.noise.NormalActionNoise), "
+            f"got {action_noise!r}."
+        )
 
 
 def check_replay_buffer(
@@ -125,6 +253,8 @@ def check_replay_buffer(
             "SEMDICE's Bellman-flow residual e = mu(s) + gamma nu(s') - nu(s) needs the next state and would need mu "
             "at every state in between. Use the default DICEReplayBuffer (replay_buffer_class=None)."
         )
+    if not (replay_buffer_kwargs is None or isinstance(replay_buffer_kwargs, dict)):
+        raise TypeError(f"replay_buffer_kwargs must be a dict or None, got {replay_buffer_kwargs!r}.")
     if initial_state != "p0":
         return
     if replay_buffer_class is not None and not issubclass(replay_buffer_class, _EpisodeStartTracker):
@@ -166,6 +296,20 @@ def _check_positive(value: Any, name: str, fix: str) -> None:
         raise ValueError(f"{name} must be > 0 and finite, got {value}: {fix}.")
 
 
+def _check_real(value: Any, name: str, fix: str) -> None:
+    """Refuse anything but a finite real number, with ``fix`` as the advice."""
+    if not is_real(value):
+        raise TypeError(f"{name} must be a float, got {value!r}: {fix}.")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}: {fix}.")
+
+
+def _check_bool(value: Any, name: str) -> None:
+    """Refuse anything but a bool: a string such as "no" would otherwise count as True."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool (True or False), got {value!r}.")
+
+
 def _check_int(value: Any, name: str, minimum: int) -> None:
     if not is_int(value):
         raise TypeError(f"{name} must be an int, got {value!r}.")
@@ -187,7 +331,7 @@ def check_action_space(action_space: spaces.Space | None, error: AssertionError)
     when the action space is not a Box.
     """
     if action_space is not None and not isinstance(action_space, spaces.Box):
-        raise ValueError(
+        raise UnsupportedSpaceError(
             f"SEMDICE needs a continuous (Box) action space, got {action_space}: its actor is a squashed "
             "Gaussian. For finite state and action spaces, solve the problem exactly with sb3_semdice.tabular.semdice."
         ) from error
@@ -200,6 +344,7 @@ def check_policy_arguments(
     n_critics: Any,
     actor_std: Any,
     use_sde: bool,
+    optimizer_kwargs: Any,
 ) -> None:
     """
     Refuse what would otherwise fail deep inside torch, build no network at all, or silently mishandle the
@@ -207,6 +352,7 @@ def check_policy_arguments(
     with ``"auto"`` resolved.
     """
     _check_observation_space(observation_space, features_extractor_class)
+    _check_optimizer_kwargs(optimizer_kwargs)
     if state_net_arch is not None and not (
         isinstance(state_net_arch, (list, tuple))
         and len(state_net_arch) > 0
@@ -226,19 +372,33 @@ def check_policy_arguments(
         raise ValueError("actor_std fixes SAC's log-std layer, which gSDE does not have: drop actor_std or use_sde.")
 
 
+def _check_optimizer_kwargs(optimizer_kwargs: Any) -> None:
+    """Refuse optimizer settings that torch would reject with a message about its own arguments, or step with."""
+    if optimizer_kwargs is None:
+        return
+    if not isinstance(optimizer_kwargs, dict):
+        raise TypeError(f"policy_kwargs['optimizer_kwargs'] must be a dict or None, got {optimizer_kwargs!r}.")
+    if "lr" in optimizer_kwargs:
+        raise ValueError(
+            "policy_kwargs['optimizer_kwargs'] must not hold 'lr': every optimizer's rate is SEMDICE's "
+            f"learning_rate; pass SEMDICE(..., learning_rate={optimizer_kwargs['lr']!r}) instead."
+        )
+    faults.check_optimizer_hyperparameters(optimizer_kwargs, "policy_kwargs['optimizer_kwargs']")
+
+
 def _check_observation_space(observation_space: spaces.Space, features_extractor_class: type) -> None:
     """Refuse observation spaces the chosen policy would silently mishandle."""
     subspaces = observation_space.spaces.values() if isinstance(observation_space, spaces.Dict) else [observation_space]
     flattens = issubclass(features_extractor_class, (FlattenExtractor, FlattenDictExtractor))
     if flattens and any(is_image_space(subspace, check_channels=False) for subspace in subspaces):
-        raise ValueError(
+        raise UnsupportedSpaceError(
             f"SEMDICE's policies are state-based, but the observation space {observation_space} holds images: "
             "the k-NN state density and the MLPs would run on raw pixels. Use state observations "
             "(e.g. sb3_semdice.envs or Shimmy's dm_control ids), or pass "
             "policy_kwargs=dict(features_extractor_class=...) with an image encoder of your own."
         )
     if isinstance(observation_space, spaces.Dict) and issubclass(features_extractor_class, FlattenExtractor):
-        raise ValueError(
+        raise UnsupportedSpaceError(
             f"The observation space is a Dict ({list(observation_space.spaces)}): use "
             'SEMDICE("MultiInputPolicy", env), or flatten it with gymnasium.wrappers.FlattenObservation.'
         )

@@ -1,14 +1,16 @@
 """
 SEMDICE's checks for NaN and inf: in the env's observations as they arrive, in a loaded replay buffer, in the weights
-before learning, and in every update's batch, losses and gradients before any weight moves. Each error names the
-term, the network or the env, and the step, where torch would fail later with a message that names neither.
+before learning, in the learning rate and the optimizers' settings before each round of updates, and in every
+update's batch, losses and gradients before any weight moves. Each error names the term, the network or the env, and
+the step, where torch would fail later with a message that names neither, or write NaN into every weight.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import pathlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -17,8 +19,17 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from torch import nn
 
+from sb3_semdice.common.validation import is_real
+
 # How an error names each of the policy's networks, by attribute.
 _NETWORKS = {"actor": "actor", "critic": "Q networks", "nu_net": "nu", "mu_net": "mu"}
+# The optimizer settings a step reads that must lie in a range (Adam's, AdamW's), with the range in words; any other
+# number among the settings must be finite.
+_RANGES: dict[str, tuple[str, Callable[[float], bool]]] = {
+    "betas": (" and in [0, 1)", lambda number: 0 <= number < 1),
+    "eps": (" and >= 0", lambda number: number >= 0),
+    "weight_decay": (" and >= 0", lambda number: number >= 0),
+}
 # How an error names each checked term of an update.
 _TERMS = {
     "observations": "batch's observations",
@@ -136,3 +147,65 @@ def check_update_finite(
         "changed no weight. Try a lower learning_rate, a larger alpha, a larger knn_shift or the nu/mu gradient "
         "penalties; check the observations for huge values."
     )
+
+
+def check_learning_rate(schedule: Callable[[float], Any], progress_remaining: float) -> None:
+    """
+    Refuse a learning rate that is not a finite float >= 0, naming the schedule, the progress and the value: Adam
+    would write NaN into every weight in one step, or step uphill. A rate of 0 (a schedule's end, or a warm-up's
+    start) is a step that changes nothing.
+
+    :param schedule: The learning rate's schedule (SB3's ``lr_schedule``, or the ``learning_rate`` argument).
+    :param progress_remaining: The progress it is read at, from 1 to 0.
+    """
+    # SB3's FloatSchedule casts the value of the schedule it wraps: read that value itself, before any cast.
+    inner = getattr(schedule, "value_schedule", schedule)
+    value = inner(progress_remaining)
+    where = f"learning_rate's schedule {inner!r} gave {value!r} at progress_remaining={progress_remaining:.6g}"
+    if isinstance(value, (str, bytes, bool, np.bool_)) or not _is_number(value):
+        raise TypeError(f"{where}: a learning rate must be a float; nothing was updated with it.")
+    if not (math.isfinite(float(value)) and float(value) >= 0):
+        raise ValueError(
+            f"{where}: a learning rate must be >= 0 and finite; nothing was updated with it. Fix the schedule."
+        )
+
+
+def _is_number(value: Any) -> bool:
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def check_optimizer_hyperparameters(settings: dict[str, Any], where: str) -> None:
+    """
+    Refuse optimizer settings that a step would read to write NaN or nonsense into the weights: a number (or pair of
+    numbers) that is not finite, Adam's ``betas`` outside [0, 1), a negative ``eps`` or ``weight_decay``.
+
+    :param settings: ``optimizer_kwargs``, or one of an optimizer's parameter groups.
+    :param where: How the error names them.
+    """
+    for name, value in settings.items():
+        numbers = list(value) if isinstance(value, (tuple, list)) else [value]
+        if not (numbers and all(map(is_real, numbers))):
+            continue  # flags (foreach, fused, ...), tensors and parameters are no numbers to check here
+        requirement, in_range = _RANGES.get(name, ("", lambda number: True))
+        if not all(math.isfinite(number) and in_range(number) for number in numbers):
+            raise ValueError(f"{where}[{name!r}] must be finite{requirement}, got {value!r}.")
+
+
+def check_optimizer_settings(
+    schedule: Callable[[float], Any], progress_remaining: float, optimizers: dict[str, th.optim.Optimizer]
+) -> None:
+    """
+    Before a round of updates: refuse the learning rate the schedule gives now, and any parameter group setting an
+    optimizer step would read (see :func:`check_optimizer_hyperparameters`), naming the optimizer.
+
+    :param optimizers: The optimizers, by what they train.
+    """
+    check_learning_rate(schedule, progress_remaining)
+    for name, optimizer in optimizers.items():
+        for group in optimizer.param_groups:
+            settings = {key: value for key, value in group.items() if key not in ("params", "lr")}
+            check_optimizer_hyperparameters(settings, f"the {name} optimizer's param group")

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import io
 import math
-import pathlib
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -12,7 +10,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor
@@ -26,7 +23,7 @@ from sb3_semdice.semdice.policies import EnsembleCritic, MlpPolicy, MultiInputPo
 SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 
 
-class SEMDICE(OffPolicyAlgorithm):
+class SEMDICE(serialization.SEMDICEFiles):
     """
     SEMDICE: Off-policy State Entropy Maximization via Stationary Distribution Correction Estimation
     (Lee, Sun & Abbeel, ICLR 2025).
@@ -144,11 +141,7 @@ class SEMDICE(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        arguments.check_coefficients(f_divergence, alpha, ent_coef, gamma, target_divergence, target_entropy, min_alpha)
-        arguments.check_estimators(initial_state, knn_k, knn_standardize, knn_dim)
-        arguments.check_batches(batch_size, buffer_size, learning_starts, knn_k)
-        arguments.check_penalties(nu_grad_penalty, mu_grad_penalty)
-        arguments.check_replay_buffer(replay_buffer_class, replay_buffer_kwargs, initial_state)
+        arguments.check_base_arguments(policy_kwargs, verbose, device)  # the rest, in _setup_model
         try:
             super().__init__(
                 policy,
@@ -201,8 +194,10 @@ class SEMDICE(OffPolicyAlgorithm):
 
         if _init_setup_model:
             self._setup_model()
+            arguments.warn_about_updates(self)
 
     def _setup_model(self) -> None:
+        arguments.check_model_arguments(self)  # a new model's arguments, or a loaded one's with load's overrides
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
             self.replay_buffer_class = DictDICEReplayBuffer if is_dict else DICEReplayBuffer
@@ -267,16 +262,6 @@ class SEMDICE(OffPolicyAlgorithm):
         faults.check_transition_finite(new_obs, infos, self.num_timesteps)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[arg-type]
 
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        previous = self.replay_buffer
-        super().load_replay_buffer(path, truncate_last_traj)
-        try:
-            serialization.check_loaded_replay_buffer(self.replay_buffer, path, self.initial_state)
-            faults.check_buffer_finite(self.replay_buffer, path)  # type: ignore[arg-type]
-        except ValueError:
-            self.replay_buffer = previous
-            raise
-
     def _named_optimizers(self) -> dict[str, th.optim.Optimizer]:
         """Every optimizer, by what it trains."""
         optimizers = {
@@ -292,7 +277,10 @@ class SEMDICE(OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         self.policy.set_training_mode(True)
-        self._update_learning_rate(list(self._named_optimizers().values()))
+        optimizers = self._named_optimizers()
+        # A NaN or negative rate would pass every check of _update and move every weight: refuse it first.
+        faults.check_optimizer_settings(self.lr_schedule, self._current_progress_remaining, optimizers)
+        self._update_learning_rate(list(optimizers.values()))
         records: list[dict[str, th.Tensor]] = []
         # torch's argument checks would stop a non-finite batch deep inside the actor's Normal, with a message that
         # names neither the array nor the step; _backward_and_check names both.
@@ -455,30 +443,6 @@ class SEMDICE(OffPolicyAlgorithm):
     ) -> SelfSEMDICE:
         arguments.warn_if_no_update(total_timesteps, reset_num_timesteps, self.num_timesteps, self.learning_starts)
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
-
-    @classmethod
-    def load(
-        cls: type[SelfSEMDICE],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfSEMDICE:
-        """
-        SB3's ``load``, with a clear error naming the file when it is missing, truncated or corrupted, lacks ``data``
-        or ``policy.pth``, or was saved by another algorithm (SAC, TD3, PPO, ...). A model whose ``policy_kwargs`` do
-        not name ``n_critics`` loads with the number of Q heads its weights hold. Arguments as in
-        :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
-        """
-        name = repr(path) if isinstance(path, io.IOBase) else serialization.check_model_file(path)
-        if "policy_kwargs" not in kwargs:
-            source = path if isinstance(path, io.IOBase) else name
-            custom_objects = serialization.with_saved_head_count(source, custom_objects)
-        with serialization.unreadable_tensors_named(name):
-            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def _excluded_save_params(self) -> list[str]:
         # The aliases of the policy's networks, and what _setup_model derives from the saved arguments.

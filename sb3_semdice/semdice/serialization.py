@@ -1,11 +1,13 @@
 """
-Reading SEMDICE model zips and replay buffers: the checks that name what is wrong with a file, and the conversion
-of models saved by earlier layouts. Those held SB3's ``ContinuousCritic`` (one module per Q head, whose weights and
+Reading and writing SEMDICE model zips and replay buffers: writes that never leave half a file, the checks that name
+what is wrong with a file or a set of parameters and leave the model as it was, and the conversion of models saved
+by earlier layouts. Those held SB3's ``ContinuousCritic`` (one module per Q head, whose weights and
 Adam statistics :class:`~sb3_semdice.semdice.policies.EnsembleCritic` loads stacked), or two Q heads by default.
 """
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import os
@@ -13,19 +15,32 @@ import pathlib
 import pickle
 import zipfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from functools import partial
+from typing import Any, TypeVar
 
 import torch as th
-from stable_baselines3.common.save_util import json_to_data
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import json_to_data, load_from_zip_file
+from stable_baselines3.common.type_aliases import GymEnv, TensorDict
+
+from sb3_semdice.common.files import atomic_path
+from sb3_semdice.semdice import faults
+
+SelfSEMDICEFiles = TypeVar("SelfSEMDICEFiles", bound="SEMDICEFiles")
+# Arguments that SEMDICE saves and no SB3 algorithm has: a zip whose data holds them was saved by SEMDICE, with
+# whichever policy class.
+_SEMDICE_ONLY_ARGUMENTS = ("knn_k", "alpha")
 
 
 def _saved_by(data: Any) -> str:
     """
-    The algorithm an SB3 zip was saved by, read from its ``data``'s policy module (``stable_baselines3.sac.policies``:
-    SAC).
+    The algorithm an SB3 zip was saved by: SEMDICE when its ``data`` holds SEMDICE's own arguments, else read from
+    the policy's module (``stable_baselines3.sac.policies``: SAC).
     """
+    if isinstance(data, dict) and all(name in data for name in _SEMDICE_ONLY_ARGUMENTS):
+        return "SEMDICE"
     policy_class = data.get("policy_class") if isinstance(data, dict) else None
     module = policy_class.get("__module__", "") if isinstance(policy_class, dict) else ""
     if module == "stable_baselines3.common.policies":
@@ -88,14 +103,176 @@ def unreadable_tensors_named(name: str) -> Iterator[None]:
         ) from None
 
 
-def check_loaded_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase, initial_state: str) -> None:
-    """Refuse a loaded replay buffer without the episodes' first observations when ``initial_state="p0"`` reads them."""
-    if initial_state == "p0" and not getattr(buffer, "store_initial_observations", False):
+def check_loaded_replay_buffer(model: OffPolicyAlgorithm, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """
+    Refuse a replay buffer just loaded into ``model`` that it cannot learn from: one collected in an env of other
+    spaces or with another number of envs, one without the episodes' first observations when ``initial_state="p0"``
+    reads them, or one whose observations hold NaN or inf.
+    """
+    buffer = model.replay_buffer
+    assert buffer is not None  # SB3's load_replay_buffer has set it
+    for what, held, expected in (
+        ("observation", buffer.observation_space, model.observation_space),
+        ("action", buffer.action_space, model.action_space),
+    ):
+        if held != expected:
+            raise ValueError(
+                f"{path} holds a replay buffer of {what} space {held}, but this model's {what} space is {expected}: "
+                "load a buffer collected in this model's env."
+            )
+    if buffer.n_envs != model.n_envs:
+        raise ValueError(
+            f"{path} holds a replay buffer of {buffer.n_envs} envs, but this model steps {model.n_envs}: load it into "
+            f"a model of {buffer.n_envs} envs (or give this one {buffer.n_envs} with set_env)."
+        )
+    if getattr(model, "initial_state", None) == "p0" and not getattr(buffer, "store_initial_observations", False):
         raise ValueError(
             f"{path} holds a {type(buffer).__name__} without the episodes' first observations, which "
             'initial_state="p0" reads: load it into a model with initial_state="data", or collect it with '
             'initial_state="p0".'
         )
+    faults.check_buffer_finite(buffer, path)
+
+
+def write_atomically(write: Callable[[Any], None], path: str | os.PathLike | io.IOBase, suffix: str) -> None:
+    """
+    ``write(path)`` through a temporary file beside the file that SB3 would write, which replaces that file only once
+    it is whole; a file object is written to as it is.
+
+    :param write: SB3's writer (``save``, ``save_replay_buffer``).
+    :param suffix: The suffix SB3's writer adds to a path that has none (``"zip"``, ``"pkl"``).
+    """
+    if isinstance(path, io.IOBase):
+        write(path)
+        return
+    target = pathlib.Path(path)
+    if target.suffix == "":
+        target = pathlib.Path(f"{target}.{suffix}")
+    with atomic_path(target, suffix=f".{suffix}") as temporary:
+        write(temporary)
+
+
+def finite_parameters(
+    load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | TensorDict, device: Any
+) -> dict[str, Any]:
+    """
+    The parameters that ``set_parameters`` is given, read from their zip where they are in one; refused, naming the
+    key, where a tensor (a weight, a running statistic, an optimizer's state) holds NaN or inf.
+    """
+    if isinstance(load_path_or_dict, dict):
+        parameters = load_path_or_dict
+    else:
+        _, parameters, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+    for name, state in parameters.items():
+        for key, tensor in _tensors(state, name):
+            if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
+                raise ValueError(
+                    f"The parameters to set hold NaN or inf in {key}: set finite ones (this model was left as it was)."
+                )
+    return parameters
+
+
+def _tensors(state: Any, key: str) -> Iterator[tuple[str, th.Tensor]]:
+    """Every tensor of a (nested) state dict, with its key path."""
+    if th.is_tensor(state):
+        yield key, state
+    elif isinstance(state, dict):
+        for name, value in state.items():
+            yield from _tensors(value, f"{key}[{name!r}]")
+    elif isinstance(state, (list, tuple)):
+        for index, value in enumerate(state):
+            yield from _tensors(value, f"{key}[{index}]")
+
+
+@contextmanager
+def restored_on_error(model: OffPolicyAlgorithm, source: Any) -> Iterator[None]:
+    """
+    Inside the block, a failure to load state dicts into ``model`` (a wrong key or shape) restores every state dict
+    that was loaded so far, and is raised as an error that names ``source`` and torch's keys.
+    """
+    names = model._get_torch_save_params()[0]
+    saved = {name: copy.deepcopy(_attribute(model, name).state_dict()) for name in names}
+    try:
+        yield
+    except (RuntimeError, ValueError, KeyError) as error:
+        for name, state in saved.items():
+            _attribute(model, name).load_state_dict(state)
+        where = "the given dict" if isinstance(source, dict) else repr(source)
+        raise ValueError(f"The parameters in {where} do not fit this model (it was left as it was): {error}") from error
+
+
+def _attribute(model: Any, name: str) -> Any:
+    for part in name.split("."):
+        model = getattr(model, part)
+    return model
+
+
+class SEMDICEFiles(OffPolicyAlgorithm):
+    """
+    SB3's off-policy algorithm with SEMDICE's reading and writing of model zips and replay buffers: a write that
+    fails midway leaves the file that was there as it was, and what cannot be read, or does not fit the model, gets
+    an error naming the file or the key and leaves the model as it was.
+    """
+
+    initial_state: str
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        previous = self.replay_buffer
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)
+            check_loaded_replay_buffer(self, path)
+        except Exception:
+            # A file that is refused, or cannot be read, leaves the model's own buffer in place.
+            self.replay_buffer = previous
+            raise
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """SB3's ``save_replay_buffer``; a write that fails midway leaves the file that was there as it was."""
+        write_atomically(super().save_replay_buffer, path, suffix="pkl")
+
+    @classmethod
+    def load(
+        cls: type[SelfSEMDICEFiles],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfSEMDICEFiles:
+        """
+        SB3's ``load``, with a clear error naming the file when it is missing, truncated or corrupted, lacks ``data``
+        or ``policy.pth``, or was saved by another algorithm (SAC, TD3, PPO, ...). A model whose ``policy_kwargs`` do
+        not name ``n_critics`` loads with the number of Q heads its weights hold. Arguments as in
+        :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
+        """
+        name = repr(path) if isinstance(path, io.IOBase) else check_model_file(path)
+        if "policy_kwargs" not in kwargs:
+            source = path if isinstance(path, io.IOBase) else name
+            custom_objects = with_saved_head_count(source, custom_objects)
+        with unreadable_tensors_named(name):
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save`` (a path without a suffix gets ``.zip``); a failed write leaves the file as it was."""
+        write_atomically(partial(super().save, exclude=exclude, include=include), path, suffix="zip")
+
+    def set_parameters(
+        self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: th.device | str = "auto"
+    ) -> None:
+        """
+        SB3's ``set_parameters``; wrong keys or shapes, and tensors that hold NaN or inf, get an error naming the key
+        and change nothing.
+        """
+        parameters = finite_parameters(load_path_or_dict, device)
+        with restored_on_error(self, load_path_or_dict):
+            super().set_parameters(parameters, exact_match, device)
 
 
 def with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any] | None) -> dict[str, Any] | None:
