@@ -19,10 +19,17 @@ Protocol of :func:`state_entropy`:
   which is why the scale is fixed once per domain and the same for every method and run.
 * **estimator**: Kozachenko-Leonenko with the k-th nearest neighbour, k = 12
   (:func:`~sb3_semdice.common.density.kozachenko_leonenko_entropy`).
-* **seed**: ``seed`` seeds the first reset, the policy's action sampling (in a forked torch RNG, so
-  the caller's random streams are left alone, held by one thread at a time, so that calls from
-  several threads give the number of a serial call) and the subsampling: a fixed seed gives the same
-  number.
+* **seed**: ``seed`` seeds the first reset, the policy's action sampling (in a forked torch RNG, held
+  by one thread at a time, so that calls from several threads give the number of a serial call) and
+  the subsampling: a fixed seed gives the same number. Seeded or not, the caller's random streams are
+  left as they were: torch's, numpy's and Python's global ones, and the environment's action space
+  (the random policy samples from a copy). Only the environment's own generator is reseeded, by the
+  seeded first reset.
+* **episode length**: an episode may have at most ``max_episode_steps`` steps: by default the
+  environment's time limit (its ``TimeLimit`` wrapper or ``spec.max_episode_steps``), or, for an
+  environment without one, ``DEFAULT_MAX_EPISODE_STEPS`` (100 000, a hundred URLB episodes). A longer
+  episode is refused with an error, since the protocol needs complete episodes and an environment
+  whose episodes never end would otherwise never return.
 """
 
 from __future__ import annotations
@@ -31,9 +38,10 @@ import contextlib
 import functools
 import json
 import os
+import random
 import re
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from importlib import resources
 from typing import Any
 
@@ -42,21 +50,26 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 
 from sb3_semdice.baselines import RandomPolicy
 from sb3_semdice.common.density import kozachenko_leonenko_entropy
+from sb3_semdice.common.files import atomic_path
 from sb3_semdice.common.validation import is_int
 
 DEFAULT_N_STATES = 10_000
 DEFAULT_K = 12
+# The longest episode of an environment without a time limit: generous (a hundred 1000-step URLB episodes), so that
+# only an environment whose episodes never end reaches it.
+DEFAULT_MAX_EPISODE_STEPS = 100_000
 SCALES_RESOURCE = "data/entropy_scales.json"
 
 ScaleSpec = str | float | Sequence[float] | np.ndarray | None
 
-# torch has one global random generator, which SB3's predict samples from: a seeded rollout forks it,
-# and two threads that fork it at once would draw from each other's seeded stream.
-_SEEDED_ROLLOUT = threading.Lock()
+# torch has one global random generator, which SB3's predict samples from: a rollout forks it, and two threads
+# that fork it at once would draw from each other's stream and restore each other's state.
+_ROLLOUT = threading.Lock()
 
 
 @functools.cache
@@ -100,27 +113,46 @@ def resolve_scale(scale: ScaleSpec, env: gym.Env | str, obs_dim: int) -> np.ndar
         if scale == "none":
             return np.ones(obs_dim)
         scale = load_entropy_scales()["domains"][scale]["scale"]
-    values = np.asarray(scale, dtype=np.float64)
+    values = scale_values(scale)
     if values.ndim == 0:
         values = np.full(obs_dim, float(values))
     if values.shape != (obs_dim,):
         raise ValueError(f"The scale has shape {values.shape}, the flattened observations have {obs_dim} dimensions.")
-    if not np.all(values > 0):
-        raise ValueError("Every entry of the scale must be > 0.")
     return values
 
 
-def named_scale(scale: ScaleSpec, env: gym.Env | str) -> ScaleSpec:
+def scale_values(scale: float | Sequence[float] | np.ndarray) -> np.ndarray:
+    """
+    :param scale: A positive float or a sequence of positive floats.
+    :return: The scale as float64 numbers, of zero or one dimension.
+    """
+    try:
+        values = np.asarray(scale, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise TypeError(
+            f'scale must be None, "none", a domain name, a positive float or a sequence of them, got {scale!r}.'
+        ) from error
+    if values.ndim > 1:
+        raise ValueError(f"scale must be one number or one per observation dimension, got shape {values.shape}.")
+    if not np.all(np.isfinite(values) & (values > 0)):
+        raise ValueError(f"Every entry of the scale must be > 0 and finite, got {scale!r}.")
+    return values
+
+
+def named_scale(scale: ScaleSpec, env: gym.Env | str | None) -> ScaleSpec:
     """
     The scale with ``None`` replaced by the environment's domain; refuses an environment without a
-    shipped scale and an unknown name, before any rollout.
+    shipped scale, an unknown name and numbers that are no scale, before any rollout.
 
     :param scale: As for :func:`resolve_scale`.
-    :param env: The environment (or its id) whose domain ``scale=None`` looks up.
+    :param env: The environment (or its id) whose domain ``scale=None`` looks up; ``None`` where it is not known
+        yet, which leaves ``scale=None`` as it is.
     :return: A domain name, ``"none"``, or the numbers as given.
     """
     domains = load_entropy_scales()["domains"]
     if scale is None:
+        if env is None:
+            return None
         domain = env_domain(env)
         if domain is None:
             env_id = env if isinstance(env, str) else getattr(env.spec, "id", None)
@@ -129,7 +161,9 @@ def named_scale(scale: ScaleSpec, env: gym.Env | str) -> ScaleSpec:
                 'Pass scale="none" for raw observation units, or a float / per-dimension sequence.'
             )
         return domain
-    if isinstance(scale, str) and scale != "none" and scale not in domains:
+    if not isinstance(scale, str):
+        scale_values(scale)
+    elif scale != "none" and scale not in domains:
         raise ValueError(f'Unknown scale {scale!r}: use None, "none", one of {", ".join(domains)}, or numbers.')
     return scale
 
@@ -176,12 +210,83 @@ def _make_env(env: gym.Env | str, env_kwargs: dict[str, Any] | None = None) -> g
     return env
 
 
+def env_name(env: gym.Env) -> str:
+    """:return: What messages call an environment: its id, or else its class."""
+    return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+
+
+def time_limit(env: gym.Env) -> int | None:
+    """:return: The environment's time limit: its ``TimeLimit`` wrapper's, else its ``spec.max_episode_steps``."""
+    wrapped: gym.Env = env
+    while isinstance(wrapped, gym.Wrapper):
+        if isinstance(wrapped, gym.wrappers.TimeLimit):
+            return wrapped._max_episode_steps
+        wrapped = wrapped.env
+    return None if env.spec is None else env.spec.max_episode_steps
+
+
+def _check_max_episode_steps(max_episode_steps: Any) -> None:
+    """Refuse a bound on the episode length that is neither ``None`` nor a positive int."""
+    if not (max_episode_steps is None or (is_int(max_episode_steps) and max_episode_steps >= 1)):
+        raise ValueError(f"max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}.")
+
+
+def episode_bound(env: gym.Env, max_episode_steps: int | None) -> tuple[int, str]:
+    """
+    The most steps an episode of the rollout may have (see the protocol's episode length).
+
+    :param env: The environment rolled out.
+    :param max_episode_steps: The bound asked for, or ``None`` for the environment's time limit, else
+        ``DEFAULT_MAX_EPISODE_STEPS``.
+    :return: The bound, and where it comes from, for the message of an episode that exceeds it.
+    """
+    _check_max_episode_steps(max_episode_steps)
+    if max_episode_steps is not None:
+        return max_episode_steps, "max_episode_steps"
+    limit = time_limit(env)
+    if limit is not None:
+        return limit, "the environment's time limit"
+    return DEFAULT_MAX_EPISODE_STEPS, "DEFAULT_MAX_EPISODE_STEPS, for an environment without a time limit"
+
+
+def _check_rollout_arguments(n_states: Any, seed: Any, deterministic: Any) -> None:
+    """Refuse a state count, seed or ``deterministic`` flag of the wrong type or value."""
+    if not is_int(n_states):
+        raise TypeError(f"n_states must be an int, got {n_states!r}.")
+    if n_states < 1:
+        raise ValueError(f"n_states must be >= 1, got {n_states}.")
+    if not (seed is None or is_int(seed)):
+        raise TypeError(f"seed must be an int or None, got {seed!r}.")
+    if not isinstance(deterministic, (bool, np.bool_)):
+        raise TypeError(f"deterministic must be a bool, got {deterministic!r}.")
+
+
+@contextlib.contextmanager
+def _random_streams_kept(seed: int | None, cuda_devices: list[int]) -> Iterator[None]:
+    """
+    Roll out in a forked torch generator (seeded with ``seed``, or afresh) and leave numpy's and Python's global
+    generators as they were, which a policy's ``predict`` or an environment may draw from; one thread at a time.
+    """
+    with _ROLLOUT, th.random.fork_rng(devices=cuda_devices):
+        numpy_state, python_state = np.random.get_state(), random.getstate()
+        if seed is None:
+            th.seed()
+        else:
+            th.manual_seed(seed)
+        try:
+            yield
+        finally:
+            np.random.set_state(numpy_state)
+            random.setstate(python_state)
+
+
 def collect_states(
     model: Any,
     env: gym.Env | str,
     n_states: int = DEFAULT_N_STATES,
     seed: int | None = 0,
     deterministic: bool = False,
+    max_episode_steps: int | None = None,
 ) -> np.ndarray:
     """
     Roll out a policy and return the observations it acts on, as the protocol in this module's
@@ -194,12 +299,11 @@ def collect_states(
     :param n_states: Number of states to return.
     :param seed: Seed of the first reset, the action sampling and the subsampling; ``None`` for unseeded.
     :param deterministic: Use the policy's deterministic action (the protocol uses ``False``).
+    :param max_episode_steps: The most steps an episode may have; ``None``: the environment's time limit, or
+        ``DEFAULT_MAX_EPISODE_STEPS`` for an environment without one. A longer episode raises a ``RuntimeError``.
     :return: Flattened observations, float64, shape [n_states, obs_dim].
     """
-    if not is_int(n_states):
-        raise TypeError(f"n_states must be an int, got {n_states!r}.")
-    if n_states < 1:
-        raise ValueError(f"n_states must be >= 1, got {n_states}.")
+    _check_rollout_arguments(n_states, seed, deterministic)
     if hasattr(model, "get_vec_normalize_env") and model.get_vec_normalize_env() is not None:
         raise ValueError(
             "The model was trained on VecNormalize-d observations, which its predict() expects; "
@@ -210,19 +314,13 @@ def collect_states(
         raise TypeError(f"model must be an SB3 model (anything with SB3's predict), None or 'random', got {model!r}.")
     owns_env = isinstance(env, str)
     env = _make_env(env)
-    if is_random:
-        model = RandomPolicy(env.action_space, seed=seed)
-    device = th.device(getattr(model, "device", "cpu"))
-    cuda_devices = [device.index or 0] if device.type == "cuda" else []
-    seeded = seed is not None
     try:
-        with (
-            _SEEDED_ROLLOUT if seeded else contextlib.nullcontext(),
-            th.random.fork_rng(devices=cuda_devices, enabled=seeded),
-        ):
-            if seeded:
-                th.manual_seed(seed)
-            states = _rollout(model, env, n_states, seed, deterministic)
+        bound = episode_bound(env, max_episode_steps)
+        if is_random:
+            model = RandomPolicy(env.action_space, seed=seed)
+        device = th.device(getattr(model, "device", "cpu"))
+        with _random_streams_kept(seed, [device.index or 0] if device.type == "cuda" else []):
+            states = _rollout(model, env, n_states, seed, deterministic, bound)
     finally:
         if owns_env:
             env.close()
@@ -232,22 +330,34 @@ def collect_states(
     return states
 
 
-def _rollout(model: Any, env: gym.Env, n_states: int, seed: int | None, deterministic: bool) -> np.ndarray:
-    """Whole episodes until at least ``n_states`` observations s_0 ... s_{T-1} are collected."""
+def _rollout(
+    model: Any, env: gym.Env, n_states: int, seed: int | None, deterministic: bool, bound: tuple[int, str]
+) -> np.ndarray:
+    """Whole episodes, of at most ``bound`` steps, until at least ``n_states`` observations s_0 ... s_{T-1}."""
+    max_steps, source = bound
     states: list[np.ndarray] = []
     obs, _ = env.reset(seed=seed)
     recurrent_state, episode_start = None, np.ones((1,), dtype=bool)
+    episode_steps = 0
     while True:
         states.append(np.asarray(spaces.flatten(env.observation_space, obs), dtype=np.float64))
         action, recurrent_state = model.predict(
             obs, state=recurrent_state, episode_start=episode_start, deterministic=deterministic
         )
         obs, _, terminated, truncated, _ = env.step(action)
+        episode_steps += 1
         episode_start = np.array([terminated or truncated])
         if terminated or truncated:
             if len(states) >= n_states:
                 return np.stack(states)
             obs, _ = env.reset()
+            episode_steps = 0
+        elif episode_steps >= max_steps:
+            raise RuntimeError(
+                f"An episode of {env_name(env)} has run {max_steps} steps without ending, the most it may have "
+                f"({source}): the protocol measures complete episodes. Wrap the environment in "
+                "gymnasium.wrappers.TimeLimit, or pass max_episode_steps the length of its longest episode."
+            )
 
 
 def state_entropy(
@@ -258,6 +368,7 @@ def state_entropy(
     scale: ScaleSpec = None,
     seed: int | None = 0,
     deterministic: bool = False,
+    max_episode_steps: int | None = None,
 ) -> float:
     """
     Kozachenko-Leonenko estimate (nats) of the entropy of the states a policy visits, in the fixed
@@ -274,6 +385,7 @@ def state_entropy(
         or explicit per-dimension scales; see :func:`resolve_scale`.
     :param seed: Seed of the rollouts; a fixed seed gives a fixed number.
     :param deterministic: Evaluate the deterministic policy instead (not the protocol).
+    :param max_episode_steps: The most steps an episode may have (see :func:`collect_states`).
     :return: The entropy estimate.
     """
     _check_sizes(n_states, k)
@@ -281,13 +393,55 @@ def state_entropy(
     env = _make_env(env)
     try:
         named_scale(scale, env)
-        states = collect_states(model, env, n_states=n_states, seed=seed, deterministic=deterministic)
+        states = collect_states(
+            model, env, n_states=n_states, seed=seed, deterministic=deterministic, max_episode_steps=max_episode_steps
+        )
         scaled = states / resolve_scale(scale, env, states.shape[1])
     finally:
         if owns_env:
             env.close()
     _check_distinct(scaled, k)
     return kozachenko_leonenko_entropy(th.from_numpy(scaled), k=k)
+
+
+def _check_callback_arguments(
+    eval_env: Any,
+    eval_freq: Any,
+    seed: Any,
+    env_id: Any,
+    env_kwargs: Any,
+    best_model_save_path: Any,
+    log_path: Any,
+) -> None:
+    """Refuse an argument of :class:`EntropyEvalCallback` of the wrong type or value, naming it."""
+    if eval_env is not None and env_id is not None:
+        raise ValueError("Pass eval_env or env_id, not both.")
+    if not (is_int(eval_freq) and eval_freq >= 1):
+        raise ValueError(f"eval_freq must be an int >= 1, got {eval_freq!r}.")
+    if not (seed is None or is_int(seed)):
+        raise TypeError(f"seed must be an int or None, got {seed!r}.")
+    if not (env_id is None or isinstance(env_id, str)):
+        raise TypeError(f"env_id must be an environment id (a str) or None, got {env_id!r}.")
+    if not (env_kwargs is None or isinstance(env_kwargs, dict)):
+        raise TypeError(f"env_kwargs must be a dict of gym.make keywords or None, got {env_kwargs!r}.")
+    if env_kwargs is not None and isinstance(eval_env, gym.Env):
+        raise ValueError("env_kwargs are for an environment made from an id: make eval_env with them yourself.")
+    for name, folder in (("best_model_save_path", best_model_save_path), ("log_path", log_path)):
+        if not (folder is None or isinstance(folder, (str, os.PathLike))):
+            raise TypeError(f"{name} must be a folder (a str or path) or None, got {folder!r}.")
+
+
+def _check_spaces(eval_env: gym.Env, model: Any) -> None:
+    """Refuse an evaluation environment whose spaces are not the model's: its policy could not act in it."""
+    for name in ("observation", "action"):
+        mine, theirs = getattr(eval_env, f"{name}_space"), getattr(model, f"{name}_space")
+        # SB3 trains on channel-first images (VecTransposeImage) and its predict transposes a channel-last one.
+        transposed = is_image_space(mine) and VecTransposeImage.transpose_space(mine) == theirs
+        if mine != theirs and not transposed:
+            raise ValueError(
+                f"EntropyEvalCallback's evaluation environment {env_name(eval_env)} has the {name} space {mine}, "
+                f"the model's is {theirs}: evaluate on an environment like the one the model trains on."
+            )
 
 
 class EntropyEvalCallback(BaseCallback):
@@ -319,6 +473,7 @@ class EntropyEvalCallback(BaseCallback):
         entropy; ``None`` saves none.
     :param log_path: Folder to write ``evaluations.npz`` in after each evaluation; ``None`` writes none.
     :param verbose: 1 prints each evaluation.
+    :param max_episode_steps: The most steps an episode of the evaluation may have (see :func:`collect_states`).
     """
 
     def __init__(
@@ -334,18 +489,19 @@ class EntropyEvalCallback(BaseCallback):
         best_model_save_path: str | None = None,
         log_path: str | None = None,
         verbose: int = 1,
+        max_episode_steps: int | None = None,
     ):
+        if not is_int(verbose):
+            raise TypeError(f"verbose must be an int, got {verbose!r}.")
         super().__init__(verbose=verbose)
-        if eval_env is not None and env_id is not None:
-            raise ValueError("Pass eval_env or env_id, not both.")
-        if not (is_int(eval_freq) and eval_freq >= 1):
-            raise ValueError(f"eval_freq must be an int >= 1, got {eval_freq!r}.")
+        # Every argument now, not at the first evaluation eval_freq steps into training.
+        _check_callback_arguments(eval_env, eval_freq, seed, env_id, env_kwargs, best_model_save_path, log_path)
         _check_sizes(n_states, k)
+        _check_max_episode_steps(max_episode_steps)
         self.eval_env_spec = eval_env if eval_env is not None else env_id
         if self.eval_env_spec is not None:
-            # Now, not at the first evaluation eval_freq steps into training.
             _check_env(self.eval_env_spec)
-            named_scale(scale, self.eval_env_spec)
+        named_scale(scale, self.eval_env_spec)
         self.eval_freq = eval_freq
         self.n_states = n_states
         self.k = k
@@ -354,6 +510,7 @@ class EntropyEvalCallback(BaseCallback):
         self.env_kwargs = env_kwargs
         self.best_model_save_path = best_model_save_path
         self.log_path = log_path
+        self.max_episode_steps = max_episode_steps
         self.eval_env: gym.Env | None = None
         self._owns_env = False
         self._next_eval = eval_freq
@@ -372,6 +529,7 @@ class EntropyEvalCallback(BaseCallback):
             spec = spec.id
         self._owns_env = isinstance(spec, str)
         self.eval_env = _make_env(spec, self.env_kwargs) if isinstance(spec, str) else spec
+        _check_spaces(self.eval_env, self.model)
         resolve_scale(self.scale, self.eval_env, spaces.flatdim(self.eval_env.observation_space))
         for folder in (self.best_model_save_path, self.log_path):
             if folder is not None:
@@ -387,17 +545,24 @@ class EntropyEvalCallback(BaseCallback):
         """Measure, record and dump the state entropy now; also kept in ``timesteps`` / ``entropies``."""
         assert self.eval_env is not None
         entropy = state_entropy(
-            self.model, self.eval_env, n_states=self.n_states, k=self.k, scale=self.scale, seed=self.seed
+            self.model,
+            self.eval_env,
+            n_states=self.n_states,
+            k=self.k,
+            scale=self.scale,
+            seed=self.seed,
+            max_episode_steps=self.max_episode_steps,
         )
         is_best = entropy > max(self.entropies, default=-np.inf)
         self.timesteps.append(self.num_timesteps)
         self.entropies.append(entropy)
+        # Through a temporary file: an interrupted write leaves the previous results and best model whole.
         if self.log_path is not None:
-            np.savez(
-                os.path.join(self.log_path, "evaluations.npz"), timesteps=self.timesteps, state_entropy=self.entropies
-            )
+            with atomic_path(os.path.join(self.log_path, "evaluations.npz"), suffix=".npz") as temporary:
+                np.savez(temporary, timesteps=self.timesteps, state_entropy=self.entropies)
         if is_best and self.best_model_save_path is not None:
-            self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+            with atomic_path(os.path.join(self.best_model_save_path, "best_model.zip"), suffix=".zip") as temporary:
+                self.model.save(temporary)
         if self.verbose >= 1:
             print(f"Eval num_timesteps={self.num_timesteps}, state entropy={entropy:.3f}")
         self.logger.record("eval/state_entropy", entropy)

@@ -54,6 +54,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch as th
 
+from sb3_semdice.common.files import atomic_write_text
 from sb3_semdice.experiments.throughput import (
     QUICK,
     ThroughputSettings,
@@ -146,8 +147,7 @@ def main(argv: list[str] | None = None) -> dict:
         report["cost_curve"] = measure_cost_curve(settings)
     if "breakdown" in args.measure:
         report["breakdown"] = measure_breakdown(settings)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
+    atomic_write_text(args.out, json.dumps(report, indent=2))
     print_tables(report)
     if "results" in report:
         plot_env_steps(report, args.out.with_suffix(".png"))

@@ -64,6 +64,7 @@ from sb3_semdice.experiments.pretraining import (
     collect,
     grid_runs,
     markdown_table,
+    model_remakes,
     plan_runs,
     plot_entropy_curves,
     unmatched_settings,
@@ -124,8 +125,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--save-models",
         type=Path,
         default=DEFAULTS.save_models,
-        help="folder for each trained model, <domain>_<method>_seed<seed>.zip; "
-        "cached runs whose model it lacks run again",
+        help="folder for each trained model, <domain>_<method>_seed<seed>.zip; cached runs whose model it lacks run "
+        "again, and their model is saved if they reproduce their cached figures (else they fail: use --rerun)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--workers", type=int, default=1, help="runs at a time, on a local Ray (1: serially, no Ray)")
@@ -165,6 +166,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     plan = plan_runs(settings, args.domains, args.methods, args.seeds)
     todo = grid_runs(plan, settings, args.cache, rerun=args.rerun)
     print(f"{len(plan)} runs, {len(plan) - len(todo)} cached in {args.cache}, {len(todo)} to run.")
+    if not args.rerun:
+        for line in model_remakes(plan, settings, args.cache):
+            print(line)
     with tqdm(total=args.steps * len(todo), unit="step", disable=args.no_progress, file=sys.stdout) as progress:
         failed = run_grid(todo, args.cache, progress, workers=args.workers, ray_address=args.ray_address)
     if failed:

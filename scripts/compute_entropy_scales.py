@@ -24,6 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np
 
+from sb3_semdice.common.files import atomic_write_text
 from sb3_semdice.envs import EPISODE_STEPS, urlb_env_id
 from sb3_semdice.evaluation import DEFAULT_K, DEFAULT_N_STATES, collect_states, state_entropy
 
@@ -79,8 +80,7 @@ def main(argv: list[str] | None = None) -> None:
         },
         "domains": {domain: domain_entry(domain, args.episodes, args.seed, args.eval_seed) for domain in args.domains},
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(data, indent=1) + "\n")
+    atomic_write_text(args.output, json.dumps(data, indent=1) + "\n")
     print(f"wrote {args.output}")
 
 

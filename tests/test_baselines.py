@@ -4,6 +4,7 @@ random policy, and the URLB pre-training benchmark (its runs, and the command en
 import inspect
 import json
 import math
+import re
 import runpy
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
 from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
 from sb3_semdice.experiments import pretraining
-from sb3_semdice.experiments.grid import load_json, run_grid, save_json
+from sb3_semdice.experiments.grid import CorruptJSONError, PermanentRunError, load_json, run_grid, save_json
 from sb3_semdice.experiments.pretraining import PretrainingSettings
 
 TINY = {"learning_starts": 100, "batch_size": 32, "knn_k": 4, "policy_kwargs": {"net_arch": [16, 16]}}
@@ -219,6 +220,8 @@ def test_benchmark_command_end_to_end(tmp_path, monkeypatch, capsys):
     assert all("use_sde" not in config["model"]["policy_kwargs"] for config in (semdice, apt))
 
     # Resume: every run is cached, so nothing is trained again and the result is the same.
+    real_run_one = pretraining.run_one
+
     def fail(*args, **kwargs):
         raise AssertionError("a cached run was run again")
 
@@ -226,17 +229,37 @@ def test_benchmark_command_end_to_end(tmp_path, monkeypatch, capsys):
     main(argv)
     assert json.loads(output.read_text())["walker"] == result["walker"]
 
-    # The cache keeps results, not models: with --save-models, a run whose model is missing is run again.
-    (tmp_path / "models" / "walker_semdice_seed0.zip").unlink()
-    redone = []
-
-    def record(domain, method, seed, *args, **kwargs):
-        redone.append((domain, method, seed))
-        return runs[next(key for key in runs if key.startswith(f"{domain}/{method}/seed{seed}"))]
-
-    monkeypatch.setattr(pretraining, "run_one", record)
+    # The cache keeps results, not models: with --save-models, a cached run whose model is missing runs again to
+    # make it, says so, and, having reproduced its figures, saves its model and leaves its cached result as it was.
+    model = tmp_path / "models" / "walker_semdice_seed0.zip"
+    model.unlink()
+    cached_bytes = cache.read_bytes()
+    monkeypatch.setattr(pretraining, "run_one", real_run_one)
     main([*argv, "--save-models", str(tmp_path / "models")])
-    assert redone == [("walker", "semdice", 0)]
+    out = capsys.readouterr().out
+    assert "3 runs, 2 cached" in out and f"walker/semdice/seed0 is cached, but {model} is missing" in out
+    assert model.exists() and cache.read_bytes() == cached_bytes
+
+
+def test_a_run_made_again_for_its_model_must_reproduce_its_figures(tmp_path):
+    settings = PretrainingSettings(
+        steps=100, eval_points=1, n_states=50, net_arch=[16, 16], batch_size=16, learning_starts=50,
+        semdice_kwargs={"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}, save_models=tmp_path,
+    )  # fmt: skip
+    config = pretraining.run_config(settings, "semdice")
+    model = pretraining.model_path(tmp_path, "walker", "semdice", 0)
+    with tqdm(disable=True) as progress:
+        made = pretraining.run_one("walker", "semdice", 0, settings, config, progress)
+        model.unlink()
+        cached = {**json.loads(json.dumps(made)), "train_seconds": -1.0}
+        # Timings differ from run to run; the figures do not, so the cached result stands and the model is saved.
+        assert pretraining.run_one("walker", "semdice", 0, settings, config, progress, cached=cached) is cached
+        assert model.exists()
+        model.unlink()
+        cached["entropy"] = [cached["entropy"][0], cached["entropy"][1] + 1.0]
+        with pytest.raises(PermanentRunError, match=r"walker/semdice/seed0 was run again .* its 'entropy' came out"):
+            pretraining.run_one("walker", "semdice", 0, settings, config, progress, cached=cached)
+    assert not model.exists()
 
 
 @pytest.mark.parametrize("learning_starts, warns", [(150, False), (200, True)])
@@ -292,3 +315,15 @@ def test_ablation_summary_reads_the_settings_from_each_file(tmp_path, capsys):
         in capsys.readouterr().out
     )
     assert (tmp_path / "ablations.png").stat().st_size > 5_000
+
+
+def test_the_benchmark_names_a_corrupt_cache_and_runs_it_lacks(tmp_path):
+    settings = PretrainingSettings(steps=100, eval_points=1, n_states=50)
+    plan = pretraining.plan_runs(settings, ["walker"], ["random"], [0, 1])
+    cache = tmp_path / "runs.json"
+    cache.write_text('{"walker/random/seed0/')
+    with pytest.raises(CorruptJSONError, match=re.escape(f"{cache} is not valid JSON")):
+        pretraining.grid_runs(plan, settings, cache)
+    save_json(cache, {plan[0].key: {"steps": [0, 100], "entropy": [1.0, 1.0]}})
+    with pytest.raises(LookupError, match=re.escape(f"{cache} lacks the finished runs walker/random/seed1 ")):
+        pretraining.collect(plan, cache)

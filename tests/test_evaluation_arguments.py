@@ -1,5 +1,6 @@
 """The evaluation's malformed arguments get clear errors at once, and its estimates leave the random streams alone."""
 
+import random
 import threading
 
 import gymnasium as gym
@@ -11,7 +12,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
-from sb3_semdice.evaluation import EntropyEvalCallback, state_entropy
+from sb3_semdice import evaluation
+from sb3_semdice.evaluation import EntropyEvalCallback, collect_states, state_entropy
 
 ENV = "Pendulum-v1"
 WALKER = "urlb/walker-pretrain-v0"
@@ -102,3 +104,107 @@ def test_state_entropy_from_threads_matches_a_serial_call():
 def test_entropy_callback_refuses_at_construction(kwargs, error, message):
     with pytest.raises(error, match=message):
         EntropyEvalCallback(**kwargs)
+
+
+class _EndlessEnv(gym.Env):
+    """Random observations, and episodes that never end."""
+
+    observation_space = spaces.Box(-1, 1, (2,), np.float32)
+    action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.np_random.uniform(-1, 1, 2).astype(np.float32), {}
+
+    def step(self, action):
+        return self.np_random.uniform(-1, 1, 2).astype(np.float32), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        (dict(max_episode_steps=0), ValueError, "max_episode_steps must be an int >= 1 or None, got 0"),
+        (dict(max_episode_steps=10.0), ValueError, "max_episode_steps must be an int >= 1 or None, got 10.0"),
+        (dict(seed="1"), TypeError, "seed must be an int or None, got '1'"),
+        (dict(seed=True), TypeError, "seed must be an int or None, got True"),
+        (dict(deterministic="yes"), TypeError, "deterministic must be a bool, got 'yes'"),
+        (dict(scale=-1.0), ValueError, "Every entry of the scale must be > 0 and finite"),
+        (dict(scale=[[1.0, 1.0, 1.0]]), ValueError, "scale must be one number or one per observation dimension"),
+        (dict(scale={"walker": 1}), TypeError, 'scale must be None, "none", a domain name'),
+    ],
+)
+def test_state_entropy_refuses_rollout_arguments(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        state_entropy(**{"model": None, "env": ENV, "n_states": 100, "k": 3, "scale": "none", **kwargs})
+
+
+def test_an_episode_longer_than_max_episode_steps_is_refused():
+    with pytest.raises(RuntimeError, match=r"An episode of _EndlessEnv has run 50 steps .*\(max_episode_steps\)"):
+        state_entropy(None, _EndlessEnv(), n_states=100, k=3, scale="none", max_episode_steps=50)
+    # The bound is per episode: 100 states of 20-step episodes need no more.
+    env = gym.wrappers.TimeLimit(_EndlessEnv(), max_episode_steps=20)
+    assert np.isfinite(state_entropy(None, env, n_states=100, k=3, scale="none", max_episode_steps=20))
+
+
+def test_an_environment_without_a_time_limit_gets_the_default_bound(monkeypatch):
+    monkeypatch.setattr(evaluation, "DEFAULT_MAX_EPISODE_STEPS", 300)
+    with pytest.raises(
+        RuntimeError, match=r"has run 300 steps .*DEFAULT_MAX_EPISODE_STEPS.*gymnasium.wrappers.TimeLimit"
+    ):
+        collect_states(None, _EndlessEnv(), n_states=100)
+    # An environment's time limit is its bound, whichever is larger.
+    assert evaluation.episode_bound(gym.wrappers.TimeLimit(_EndlessEnv(), 500), None)[0] == 500
+    assert evaluation.episode_bound(gym.make(ENV), None) == (200, "the environment's time limit")
+
+
+def _random_streams() -> tuple:
+    return np.random.get_state()[1].copy(), random.getstate(), th.get_rng_state()
+
+
+@pytest.mark.parametrize("seed", [3, None])
+@pytest.mark.parametrize("policy", ["random", "model"])
+def test_state_entropy_leaves_every_random_stream_as_it_was(seed, policy):
+    env = gym.make(ENV)
+    model = (
+        SAC("MlpPolicy", env, buffer_size=100, policy_kwargs=dict(net_arch=[8]), seed=0) if policy == "model" else None
+    )
+    env.action_space.seed(5)
+    action_space_state = env.action_space.np_random.bit_generator.state
+    before = _random_streams()
+    state_entropy(model, env, n_states=200, k=3, scale="none", seed=seed)
+    after = _random_streams()
+    assert np.array_equal(before[0], after[0]) and before[1] == after[1] and th.equal(before[2], after[2])
+    assert env.action_space.np_random.bit_generator.state == action_space_state
+
+
+def test_entropy_callback_refuses_an_environment_with_other_spaces():
+    model = SAC("MlpPolicy", ENV, buffer_size=100, policy_kwargs=dict(net_arch=[8]), seed=0)
+    callback = EntropyEvalCallback(eval_env=_EndlessEnv(), eval_freq=10_000, n_states=100, scale="none", verbose=0)
+    # At the start of learn, not at the first evaluation 10 000 steps in.
+    with pytest.raises(ValueError, match=r"environment _EndlessEnv has the observation space Box\(-1.0, 1.0, \(2,\)"):
+        model.learn(10, callback=callback)
+    assert model.num_timesteps == 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        (dict(eval_freq=-5), ValueError, "eval_freq must be an int >= 1, got -5"),
+        (dict(eval_freq="100"), ValueError, "eval_freq must be an int >= 1, got '100'"),
+        (dict(n_states=100.0), TypeError, "n_states must be an int"),
+        (dict(k=0), ValueError, "k must be >= 1"),
+        (dict(seed=1.5), TypeError, "seed must be an int or None, got 1.5"),
+        (dict(env_id=None, eval_env=None, scale=0.0), ValueError, "Every entry of the scale must be > 0"),
+        (dict(env_id=None, scale="walkers"), ValueError, "Unknown scale 'walkers'"),
+        (dict(env_id=3), TypeError, "env_id must be an environment id"),
+        (dict(env_kwargs=["render_mode"]), TypeError, "env_kwargs must be a dict"),
+        (dict(env_id=None, eval_env=_EndlessEnv(), env_kwargs={}), ValueError, "env_kwargs are for an environment"),
+        (dict(log_path=3), TypeError, "log_path must be a folder"),
+        (dict(best_model_save_path=True), TypeError, "best_model_save_path must be a folder"),
+        (dict(verbose="1"), TypeError, "verbose must be an int, got '1'"),
+        (dict(max_episode_steps=0), ValueError, "max_episode_steps must be an int >= 1 or None"),
+    ],
+)
+def test_entropy_callback_refuses_arguments_at_construction(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        EntropyEvalCallback(**{"env_id": WALKER, **kwargs})

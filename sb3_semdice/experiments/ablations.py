@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 
 # SEMDICE's settings before a flag existed, so that older files read right.
 DEFAULT_SETTINGS = {"alpha": "0.5", "semdice_ent_coef": "auto", "initial_state": "data", "knn_standardize": False}
@@ -92,6 +92,4 @@ def plot_ablations(rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_title(f"{domain}: single-seed ablations")
         ax.legend(loc="lower right")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

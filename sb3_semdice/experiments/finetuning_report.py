@@ -12,7 +12,7 @@ from sb3_semdice.common.aggregate import CONFIDENCE
 from sb3_semdice.experiments.finetuning import ARMS, SCRATCH, WARM, arm_label, run_key
 from sb3_semdice.experiments.finetuning_results import DIP_FLOOR, DIP_TASKS
 from sb3_semdice.experiments.grid import save_json
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 
 
 def report_study(results: dict[str, Any], out: Path, figure: Path) -> None:
@@ -149,6 +149,4 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
     )
     legend_rows = math.ceil(len(handles) / 4)
     fig.tight_layout(rect=(0, 0.05 * legend_rows / rows, 1, 1))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from tqdm import tqdm
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
 from sb3_semdice.experiments.finetuning import (
@@ -93,10 +93,8 @@ def pretrain(domain: str, seed: int, config: FinetuneStudyConfig, path: Path, pr
     kwargs = common_kwargs(config, config.pretrain_steps, seed)
     model = SEMDICE("MlpPolicy", env, policy_kwargs=policy_kwargs, **kwargs)
     model.learn(config.pretrain_steps, callback=ProgressCallback(progress))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.stem + ".partial.zip")
-    model.save(partial)
-    os.replace(partial, path)
+    with atomic_path(path, suffix=".zip") as temporary:
+        model.save(temporary)
     env.close()
     return {"seconds": time.perf_counter() - start}
 
@@ -168,9 +166,9 @@ def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[tup
                 f"error: {source} has hidden layers {net_arch}, not --net-width {config.net_width}'s "
                 f"{network_kwargs(config)['net_arch']}: pass the --net-width it was pre-trained with."
             )
-        target = pretrained_path(folder, domain, seed)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(source, target)
+        # Whole or not at all: the study takes a model that is there for a finished one.
+        with atomic_path(pretrained_path(folder, domain, seed), suffix=".zip") as temporary:
+            shutil.copyfile(source, temporary)
 
 
 def finetune(

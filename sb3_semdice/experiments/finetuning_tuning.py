@@ -26,7 +26,7 @@ from sb3_semdice.experiments.finetuning import WARM, FinetuneStudyConfig
 from sb3_semdice.experiments.finetuning_report import report_study
 from sb3_semdice.experiments.finetuning_results import DIP_FLOOR, normalised_area, run_finetune_study
 from sb3_semdice.experiments.grid import relative_to, save_json
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 
 REPORTED_SEEDS = range(0, 3)
 TASKS = ("stand", "walk", "flip")
@@ -211,6 +211,4 @@ def plot_tuning(result: dict[str, Any], path: Path) -> None:
     axes[0][-1].legend(fontsize=8)
     fig.suptitle(f"Warm-start tuning (chosen, thick: {result['chosen']})")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

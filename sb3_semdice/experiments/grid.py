@@ -7,8 +7,10 @@ or as Ray tasks, with every finished run merged at once into a JSON cache that s
   Ray of ``workers`` CPUs started for the grid, on the cluster at ``ray_address``, or on the Ray that
   the caller already initialised. Workers return their results; only this process writes the cache.
 
-Either way a run that raises is retried once and, if it fails again, reported while the rest of the grid
-goes on; an interrupted grid loses only its unfinished runs. One progress bar counts the grid's steps.
+Either way a run that raises is retried once (unless it raises :class:`PermanentRunError`) and, if it fails
+again, reported while the rest of the grid goes on; an interrupted grid loses only its unfinished runs, and a
+cache found corrupt when a run is merged in loses nothing (:func:`merge_json`). One progress bar counts the grid's
+steps.
 """
 
 from __future__ import annotations
@@ -17,17 +19,25 @@ import importlib.util
 import json
 import os
 import traceback
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from filelock import FileLock
 from tqdm import tqdm
 
+from sb3_semdice.common.files import atomic_write_text
+
 # A failed run goes once more before it is reported: a crash on one node should not cost a grid its run.
 ATTEMPTS = 2
+
+
+class PermanentRunError(RuntimeError):
+    """A run's error that another attempt would only repeat (it follows from the run's inputs): reported at once."""
 
 
 @dataclass(frozen=True)
@@ -50,17 +60,32 @@ class GridRun:
     steps: int = 1
 
 
+class CorruptJSONError(ValueError):
+    """A JSON file of the experiments that does not hold a JSON object: cut short, or edited into something else."""
+
+
 def load_json(path: Path) -> dict[str, Any]:
-    """:return: the JSON object in ``path``, or ``{}`` where there is no such file"""
-    return json.loads(path.read_text()) if path.exists() else {}
+    """
+    :return: the JSON object in ``path``, or ``{}`` where there is no such file
+    :raises CorruptJSONError: where the file holds no JSON object; the message names it
+    """
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CorruptJSONError(
+            f"{path} is not valid JSON ({error}): it was cut short or edited. Mend it, or move it aside to start "
+            "afresh (its finished runs are then run again)."
+        ) from error
+    if not isinstance(data, dict):
+        raise CorruptJSONError(f"{path} holds a JSON {type(data).__name__}, not an object: mend it or move it aside.")
+    return data
 
 
 def save_json(path: Path, data: Any) -> None:
-    """Write through a temporary file and ``os.replace``, so that an interruption never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
-    partial.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(partial, path)
+    """Write ``data`` through :func:`~sb3_semdice.common.files.atomic_write_text`: never half a file."""
+    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 def merge_json(path: Path, entries: dict[str, Any]) -> dict[str, Any]:
@@ -68,11 +93,24 @@ def merge_json(path: Path, entries: dict[str, Any]) -> dict[str, Any]:
     Add ``entries`` to the JSON object in ``path`` (other processes may write it too: this holds its lock
     while it reads and writes, so none of their entries is lost).
 
+    A corrupt file (:class:`CorruptJSONError`) does not cost ``entries``, which are often a run that just finished:
+    it is moved aside to ``<name>.corrupt-<time>``, ``entries`` are written in its place, and a warning names both.
+
     :return: the merged object, as written
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(path.with_name(f"{path.name}.lock")):
-        merged = {**load_json(path), **entries}
+        try:
+            merged = {**load_json(path), **entries}
+        except CorruptJSONError as error:
+            aside = path.with_name(f"{path.name}.corrupt-{datetime.now():%Y%m%dT%H%M%S%f}")
+            os.replace(path, aside)
+            warnings.warn(
+                f"{error} Moved it to {aside} and wrote the new entries to a fresh {path}; the entries of {aside} "
+                f"are not in it (mend {aside} and merge it back to keep them).",
+                stacklevel=2,
+            )
+            merged = dict(entries)
         save_json(path, merged)
     return merged
 
@@ -156,8 +194,13 @@ def run_grid(
     return _run_serially(runs, cache, progress)
 
 
-def _report(progress: tqdm, run: GridRun, attempt: int, error: str) -> None:
-    again = "retrying" if attempt < ATTEMPTS else "giving up"
+def _gives_up(error: BaseException, attempt: int) -> bool:
+    """:return: whether a run that raised ``error`` at ``attempt`` is not tried again"""
+    return attempt >= ATTEMPTS or isinstance(error, PermanentRunError)
+
+
+def _report(progress: tqdm, run: GridRun, attempt: int, gives_up: bool, error: str) -> None:
+    again = "giving up" if gives_up else "retrying"
     progress.write(f"{run.name} failed (attempt {attempt} of {ATTEMPTS}, {again}):\n{error}")
 
 
@@ -169,16 +212,18 @@ def _run_serially(runs: Sequence[GridRun], cache: Path, progress: tqdm) -> list[
             progress.set_postfix_str(run.name)
             try:
                 result = run.function(*run.args, progress)
-            except Exception:  # any error of one run; the grid goes on
-                _report(progress, run, attempt, traceback.format_exc())
+            except Exception as error:  # any error of one run; the grid goes on
+                gives_up = _gives_up(error, attempt)
+                _report(progress, run, attempt, gives_up, traceback.format_exc())
                 # A failed attempt's partial progress does not count.
                 progress.n = start
                 progress.refresh()
+                if gives_up:
+                    failed.append(run)
+                    break
             else:
                 merge_json(cache, {run.key: result})
                 break
-        else:
-            failed.append(run)
         progress.n = start + run.steps
         progress.refresh()
     return failed
@@ -203,9 +248,10 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
         run = runs[index]
         try:
             result = ray.get(done)
-        except Exception as error:  # the run raised (a RayTaskError) or its worker died
-            _report(progress, run, attempts[index], str(error))
-            if attempts[index] < ATTEMPTS:
+        except Exception as error:  # the run raised (a RayTaskError, also an instance of its cause) or its worker died
+            gives_up = _gives_up(error, attempts[index])
+            _report(progress, run, attempts[index], gives_up, str(error))
+            if not gives_up:
                 submit(index)
                 continue
             failed.append(run)

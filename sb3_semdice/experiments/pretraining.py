@@ -14,6 +14,7 @@ configuration (:func:`run_key`), so that a cached run is found again as long as 
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import time
@@ -28,15 +29,18 @@ from tqdm import tqdm
 
 from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT
+from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
 from sb3_semdice.evaluation import state_entropy
 from sb3_semdice.experiments.callbacks import TrainStats
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
-from sb3_semdice.experiments.grid import GridRun, load_json
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.experiments.grid import GridRun, PermanentRunError, load_json
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
 METHODS = ("semdice", "apt", "random")
+# What a run measured, which a run made again for its model must reproduce; its timings may differ.
+FIGURES = ("steps", "entropy", "diagnostics")
 # Seeds of one (domain, method) in the order they ran: [(seed, run's cached result)].
 SeededRuns = dict[tuple[str, str], list[tuple[int, dict[str, Any]]]]
 
@@ -173,12 +177,21 @@ def model_path(folder: Path, domain: str, method: str, seed: int) -> Path:
 
 
 def run_one(
-    domain: str, method: str, seed: int, settings: PretrainingSettings, config: dict[str, Any], progress: tqdm
+    domain: str,
+    method: str,
+    seed: int,
+    settings: PretrainingSettings,
+    config: dict[str, Any],
+    progress: tqdm,
+    cached: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """
     Pre-train one method on one domain with one seed, evaluating along the way.
 
     :param config: the run's configuration (:func:`run_config`), recorded with its result
+    :param cached: the run's cached result, when it runs again only to make the model that ``settings.save_models``
+        lacks: the model is saved only if the run's figures come out the same (:func:`check_same_figures`), and the
+        cached result is returned as it was
     :return: the evaluation steps, the entropy at each, the seconds spent learning and evaluating, the env steps/s
         while learning and the means of the training diagnostics between evaluations
     """
@@ -221,20 +234,44 @@ def run_one(
             entropies.append(state_entropy(model, eval_env, **measure))
             eval_seconds += time.perf_counter() - start
             progress.set_postfix_str(f"{domain}/{method}/seed{seed} step {step}: H={entropies[-1]:.2f}")
+        result = {
+            "config": config,
+            "steps": steps,
+            "entropy": entropies,
+            "train_seconds": train_seconds,
+            "eval_seconds": eval_seconds,
+            "steps_per_second": settings.steps / train_seconds,
+            "diagnostics": history,
+        }
+        if cached is not None:
+            check_same_figures(f"{domain}/{method}/seed{seed}", cached, result)
         if settings.save_models is not None:
-            model.save(model_path(settings.save_models, domain, method, seed))
+            with atomic_path(model_path(settings.save_models, domain, method, seed), suffix=".zip") as temporary:
+                model.save(temporary)
     finally:
         env.close()
         eval_env.close()
-    return {
-        "config": config,
-        "steps": steps,
-        "entropy": entropies,
-        "train_seconds": train_seconds,
-        "eval_seconds": eval_seconds,
-        "steps_per_second": settings.steps / train_seconds,
-        "diagnostics": history,
-    }
+    return result if cached is None else cached
+
+
+def check_same_figures(name: str, cached: dict[str, Any], result: dict[str, Any]) -> None:
+    """
+    Refuse a run made again for its model whose figures (``FIGURES``: its entropy curve and training diagnostics,
+    not its timings) differ from its cached result's: its model is not the one those figures were measured on.
+
+    :param name: the run, as the message names it
+    :raises PermanentRunError: naming the first figure that differs, and the fix
+    """
+    # Through JSON, as the cached result went: its tuples are lists, its floats the same floats.
+    made = json.loads(json.dumps(result))
+    for figure in FIGURES:
+        if cached.get(figure) != made[figure]:
+            raise PermanentRunError(
+                f"{name} was run again to make its model, and its {figure!r} came out different from the cached "
+                f"result's (cached {cached.get(figure)!r}, now {made[figure]!r}; another machine or library "
+                "version?). Its model was not saved and its cached result is kept: run with rerun (--rerun) to "
+                "replace the cached results with new runs and their models."
+            )
 
 
 def plan_runs(
@@ -250,28 +287,52 @@ def plan_runs(
     return plan
 
 
-def needs_run(run: PlannedRun, cache: dict[str, Any], settings: PretrainingSettings, rerun: bool = False) -> bool:
+def needs_model(run: PlannedRun, cache: dict[str, Any], settings: PretrainingSettings) -> bool:
     """
     :param cache: the cached runs, by key
-    :param rerun: whether to run again what is cached
-    :return: whether the run must be done: it is not cached, ``rerun`` asks for it, or ``settings.save_models`` wants
-        its model and the folder lacks it (the cache keeps results, not models, e.g. in a fresh clone)
+    :return: whether the run is cached but ``settings.save_models`` wants its model and the folder lacks it (the
+        cache keeps results, not models, e.g. in a fresh clone)
     """
-    if rerun or run.key not in cache:
-        return True
-    if settings.save_models is None or run.method == "random":
+    if run.key not in cache or settings.save_models is None or run.method == "random":
         return False
     return not model_path(settings.save_models, run.domain, run.method, run.seed).exists()
 
 
+def needs_run(run: PlannedRun, cache: dict[str, Any], settings: PretrainingSettings, rerun: bool = False) -> bool:
+    """
+    :param cache: the cached runs, by key
+    :param rerun: whether to run again what is cached
+    :return: whether the run must be done: it is not cached, ``rerun`` asks for it, or it must make its model
+        (:func:`needs_model`)
+    """
+    return rerun or run.key not in cache or needs_model(run, cache, settings)
+
+
+def model_remakes(plan: list[PlannedRun], settings: PretrainingSettings, cache: Path) -> list[str]:
+    """:return: a line for each cached run that runs again to make its model (:func:`needs_model`), saying why"""
+    cached = load_json(cache)
+    return [
+        f"{run.domain}/{run.method}/seed{run.seed} is cached, but "
+        f"{model_path(settings.save_models, run.domain, run.method, run.seed)} is missing: it runs again to make its "
+        "model, which is saved only if the run reproduces its cached figures (the cached result is kept either way)."
+        for run in plan
+        if settings.save_models is not None and needs_model(run, cached, settings)
+    ]
+
+
 def grid_runs(plan: list[PlannedRun], settings: PretrainingSettings, cache: Path, rerun: bool = False) -> list[GridRun]:
-    """:return: the planned runs that must be done (see :func:`needs_run`), as grid tasks of ``settings.steps`` steps"""
+    """
+    :return: the planned runs that must be done (see :func:`needs_run`), as grid tasks of ``settings.steps`` steps;
+        a run that is done only to make its model is handed its cached result (``run_one``'s ``cached``)
+    """
     cached = load_json(cache)
     return [
         GridRun(
             run.key,
             f"{run.domain}/{run.method}/seed{run.seed}",
-            run_one,
+            functools.partial(run_one, cached=cached[run.key])
+            if not rerun and needs_model(run, cached, settings)
+            else run_one,
             (run.domain, run.method, run.seed, settings, run.config),
             settings.steps,
         )
@@ -299,6 +360,12 @@ def collect(plan: list[PlannedRun], cache: Path) -> dict[str, Any]:
     """:return: the planned runs' results from the cache, aggregated (:func:`aggregate`)"""
     # Re-read: the grid merged its runs in, beside those of any other process sharing this cache.
     cached = load_json(cache)
+    missing = [f"{run.domain}/{run.method}/seed{run.seed}" for run in plan if run.key not in cached]
+    if missing:
+        raise LookupError(
+            f"{cache} lacks the finished runs {', '.join(missing)} (was it moved aside as corrupt, or edited?): "
+            "run the benchmark again to redo them."
+        )
     runs: SeededRuns = {}
     for run in plan:
         runs.setdefault((run.domain, run.method), []).append((run.seed, cached[run.key]))
@@ -359,6 +426,4 @@ def plot_entropy_curves(result: dict[str, Any], domains: list[str], path: Path) 
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.common.files import atomic_write_text
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.tabular import (
     PolicyMixture,
     TabularMDP,
@@ -314,8 +315,7 @@ def write_study(results: dict[str, Any], out_dir: Path) -> None:
     :param results: the results of :func:`run_study`
     :param out_dir: the folder of ``tabular_study.json`` and ``tabular_study.png``
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "tabular_study.json").write_text(json.dumps(results, indent=1))
+    atomic_write_text(out_dir / "tabular_study.json", json.dumps(results, indent=1))
     plot_study(results, out_dir / "tabular_study.png")
 
 
@@ -357,5 +357,4 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
         fontsize=10,
     )
     figure.tight_layout()
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
+    save_figure(figure, path, dpi=130)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.experiments.throughput import ALGORITHMS, ENV_STEP_ARMS, TWIN_Q_HEADS
 
 
@@ -131,8 +131,7 @@ def plot_env_steps(report: dict, path: Path) -> None:
     ax.legend(loc="upper right")
     ax.margins(y=0.15)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def plot_cost_curve(report: dict, path: Path) -> None:
@@ -175,8 +174,7 @@ def plot_cost_curve(report: dict, path: Path) -> None:
         "bars: per-round range"
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def plot_breakdown(report: dict, path: Path) -> None:
@@ -200,5 +198,4 @@ def plot_breakdown(report: dict, path: Path) -> None:
     ax.title.set_fontsize(9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

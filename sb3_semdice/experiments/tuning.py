@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sb3_semdice.experiments.grid import GridFailure, relative_to, run_grid
-from sb3_semdice.experiments.plotting import pyplot
+from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.experiments.pretraining import PretrainingSettings, collect, grid_runs, plan_runs
 
 # The seeds the benchmark reports, which no choice here may look at.
@@ -233,6 +233,4 @@ def plot_arms(result: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(f"SEMDICE tuning (chosen, orange: {result['chosen']})")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
