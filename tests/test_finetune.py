@@ -1,5 +1,6 @@
 """SEMDICE -> SAC/TD3 hand-off and warm start: exact copies, clear refusals, training afterwards."""
 
+import io
 import re
 from pathlib import Path
 
@@ -215,6 +216,44 @@ def test_hand_off_into_a_trained_model_resets_its_actor_optimizer(semdice):
     _assert_same_sac_actor(model, semdice, _sample(semdice.observation_space))
 
 
+BAD_HAND_OFF_ARGUMENTS = {
+    "copy_critic a string": (dict(copy_critic="yes"), TypeError, "copy_critic must be True or False, not 'yes'"),
+    "warm_start a dict": (dict(warm_start={"anchor": None}), TypeError, "warm_start must be a WarmStart, True, False"),
+    "algo a number": (dict(algo=3), ValueError, "SEMDICE hands off to SAC or TD3 .*, not 3: pass algo='sac'"),
+    "algo another class": (dict(algo=PPO), ValueError, "SEMDICE hands off to SAC or TD3 .*, not PPO"),
+    "pretrained a number": (dict(pretrained=3), TypeError, "pretrained must be a SEMDICE model or the path of its zip"),
+    "env of another domain": (
+        dict(env="MountainCarContinuous-v0"),
+        ValueError,
+        r"observation spaces differ: SEMDICE was pre-trained with Box\(.*\(3,\).*, the SAC model's environment has "
+        r"Box\(.*\(2,\)",
+    ),
+    "env with discrete actions": (
+        dict(env=gym.make("CartPole-v1")),
+        ValueError,
+        r"action spaces differ: SEMDICE was pre-trained with Box\(-2\.0, 2\.0.*environment has Discrete\(2\)",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", BAD_HAND_OFF_ARGUMENTS)
+def test_hand_off_arguments_are_checked_before_a_model_is_built(semdice, case, monkeypatch):
+    overrides, error, message = BAD_HAND_OFF_ARGUMENTS[case]
+    arguments = {"algo": "sac", "env": "Pendulum-v1", "pretrained": semdice, **overrides}
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("a model was built")
+
+    monkeypatch.setattr(SAC, "_setup_model", no_model)
+    with pytest.raises(error, match=message):
+        make_finetune_model(**arguments)
+
+
+def test_init_from_semdice_checks_copy_critic(semdice):
+    with pytest.raises(TypeError, match="copy_critic must be True or False, not 1"):
+        init_from_semdice(SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=small()), semdice, copy_critic=1)
+
+
 def test_policy_kwargs_that_break_the_copy_are_refused(semdice):
     with pytest.raises(ValueError, match=r"net_arch differs: SEMDICE's is \[32, 32\], the SAC model's \[64\]"):
         make_finetune_model("sac", "Pendulum-v1", semdice, policy_kwargs={"net_arch": [64]})
@@ -400,6 +439,33 @@ def test_saved_warm_start_model_loads_with_the_base_class(semdice, tmp_path, alg
         _deterministic_actions(loaded, observations), _deterministic_actions(model, observations)
     )
     assert warm_class.load(tmp_path / "model.zip").warm_start is None
+
+
+@pytest.mark.parametrize("name, saved", [("model.zip", "model.zip"), ("model", "model.zip"), ("m.tar", "m.tar")])
+def test_warm_start_model_saves_under_sb3s_name(semdice, tmp_path, name, saved):
+    model = _warm_model(semdice, "sac", WarmStart(critic_warmup_steps=10))
+    model.save(str(tmp_path / name))
+    assert sorted(path.name for path in tmp_path.iterdir()) == [saved]
+    buffer = io.BytesIO()
+    model.save(buffer)
+    assert buffer.getvalue()[:2] == b"PK"
+
+
+def test_failed_warm_start_save_leaves_the_previous_model(semdice, tmp_path, monkeypatch):
+    model = _warm_model(semdice, "td3", WarmStart(critic_warmup_steps=10))
+    model.save(tmp_path / "model.zip")
+    before = (tmp_path / "model.zip").read_bytes()
+
+    def full_disk(save_path, *args, **kwargs):
+        Path(save_path).write_bytes(b"PK half a zip")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("stable_baselines3.common.base_class.save_to_zip_file", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        model.save(tmp_path / "model.zip")
+    assert (tmp_path / "model.zip").read_bytes() == before
+    assert [path.name for path in tmp_path.iterdir()] == ["model.zip"]
+    assert type(TD3.load(tmp_path / "model.zip")) is TD3
 
 
 BAD_WARM_STARTS = {

@@ -82,7 +82,7 @@ def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_pat
         (["--no-warm-start", "--anchor", "kl"], "error: --no-warm-start turns the warm start off: drop --anchor"),
         (
             ["-params", "unknown_setting:1"],
-            "error: SAC.__init__() got an unexpected keyword argument 'unknown_setting'",
+            "error: SAC has no argument unknown_setting (from -params/--hyperparams): remove it, or check its spelling",
         ),
         (["-conf", "missing.yml"], "error: No hyperparameter file missing.yml"),
     ],

@@ -11,13 +11,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import importlib
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-from rl_zoo3.utils import StoreDict
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -25,8 +26,17 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_semdice.common.files import atomic_path
+from sb3_semdice.finetune.errors import one_line_mistakes
 from sb3_semdice.finetune.handoff import describe_setting, make_finetune_model
-from sb3_semdice.finetune.hyperparams import ARCHITECTURE_KEYS, algorithm_kwargs, read_hyperparams
+from sb3_semdice.finetune.hyperparams import (
+    ARCHITECTURE_KEYS,
+    algorithm_kwargs,
+    check_algorithm_settings,
+    check_n_timesteps,
+    parse_settings,
+    read_hyperparams,
+)
 from sb3_semdice.finetune.pretrained import ALGOS, load_semdice
 from sb3_semdice.finetune.warm_start import ANCHORS, WarmStart
 
@@ -36,6 +46,23 @@ _PRINTED_SETTINGS = (
     "ent_coef", "target_entropy", "target_update_interval", "action_noise", "policy_delay", "target_policy_noise",
     "target_noise_clip",
 )  # fmt: skip
+# The evaluation env's seed is --seed plus this; both must be numpy seeds, in [0, 2**32).
+EVAL_SEED_OFFSET = 1000
+HYPERPARAMS_FLAG = "-params/--hyperparams"
+
+
+class SettingsAction(argparse.Action):
+    """rl_zoo3's ``KEY:VALUE`` settings (:func:`~sb3_semdice.finetune.hyperparams.parse_settings`), as a dict."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        flag = "/".join(self.option_strings)
+        setattr(namespace, self.dest, parse_settings(values, flag))
 
 
 def add_warm_start_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,13 +139,15 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "-conf", "--conf-file", help="rl_zoo3-format yml file (default: sb3-semdice's hyperparams/<algo>.yml)"
     )
     parser.add_argument(
-        "-params", "--hyperparams", nargs="+", action=StoreDict, default={}, metavar="KEY:VALUE",
+        "-params", "--hyperparams", nargs="+", action=SettingsAction, default={}, metavar="KEY:VALUE",
         help="override the file's settings, rl_zoo3's syntax: learning_rate:1e-4 batch_size:256",
     )  # fmt: skip
     parser.add_argument(
         "-f", "--log-folder", help="folder for the evaluations and the final model (default: under logs/finetune)"
     )
-    parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every N env steps")
+    parser.add_argument(
+        "--eval-freq", type=int, default=10_000, help="evaluate every N env steps (the final evaluation always runs)"
+    )
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
     parser.add_argument(
         "--action-noise", type=float, help="std of the Gaussian exploration noise (default: the file's; TD3/DDPG: 0.1)"
@@ -126,6 +155,45 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default="auto", help="torch device")
     add_warm_start_arguments(parser)
     return parser.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """
+    Refuse the flags that no run can take, before anything runs.
+
+    :param args: the parsed command line
+    :raises ValueError: naming the flag and what it takes
+    """
+    counts = {
+        "-n/--n-timesteps": args.n_timesteps,
+        "--eval-freq": args.eval_freq,
+        "--eval-episodes": args.eval_episodes,
+    }
+    for flag, value in counts.items():
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}.")
+    if not 0 <= args.seed < 2**32 - EVAL_SEED_OFFSET:
+        raise ValueError(
+            f"--seed must be in [0, 2**32 - {EVAL_SEED_OFFSET}) (the evaluation env's is --seed + {EVAL_SEED_OFFSET}), "
+            f"got {args.seed}."
+        )
+    if args.action_noise is not None and not 0 <= args.action_noise < math.inf:
+        raise ValueError(f"--action-noise must be a finite std >= 0, got {args.action_noise}.")
+    check_env_id(args.env)
+
+
+def check_env_id(env_id: str) -> None:
+    """
+    :param env_id: ``--env``, as ``gymnasium.make`` reads it: an optional module to import and ``:``, then the id
+    :raises ValueError: naming the flag, when gymnasium has no such environment
+    """
+    module, _, gym_id = env_id.rpartition(":")
+    try:
+        if module:
+            importlib.import_module(module)
+        gym.spec(gym_id)
+    except (ModuleNotFoundError, gym.error.Error) as error:
+        raise ValueError(f"--env {env_id}: {error}") from None
 
 
 def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
@@ -139,11 +207,13 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     elif issubclass(ALGOS[args.algo], TD3) and "noise_type" not in hyperparams:
         # SB3's TD3 explores only through its action noise, which is off by default.
         hyperparams.update(noise_type="normal", noise_std=0.1)
-    file_timesteps = int(hyperparams.pop("n_timesteps", 100_000))
+    timesteps_source = HYPERPARAMS_FLAG if "n_timesteps" in args.hyperparams else source
+    file_timesteps = check_n_timesteps(hyperparams.pop("n_timesteps", 100_000), timesteps_source)
     n_timesteps = file_timesteps if args.n_timesteps is None else args.n_timesteps
     env = make_vec_env(args.env, seed=args.seed)
-    eval_env = make_vec_env(args.env, seed=args.seed + 1000)
+    eval_env = make_vec_env(args.env, seed=args.seed + EVAL_SEED_OFFSET)
     kwargs = algorithm_kwargs(hyperparams, env.action_space)
+    check_algorithm_settings(ALGOS[args.algo], kwargs, args.hyperparams, source)
     model = make_finetune_model(
         args.algo, env, pretrained, copy_critic=args.copy_critic, warm_start=warm_start,
         seed=args.seed, device=args.device, **kwargs,
@@ -174,15 +244,21 @@ def _describe_kwargs(kwargs: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Command-line entry point; see ``python -m sb3_semdice.finetune --help``."""
-    args = parse_args(argv)
+    """
+    Command-line entry point; see ``python -m sb3_semdice.finetune --help``. A user's mistake (a flag, a file,
+    a setting) ends it with one line (:func:`~sb3_semdice.finetune.errors.one_line_mistakes`), anything else with
+    its traceback.
+    """
+    with one_line_mistakes(""):
+        _run(parse_args(argv))
+
+
+def _run(args: argparse.Namespace) -> None:
+    """Check the flags, build the model, fine-tune, save and evaluate it."""
+    check_args(args)
     # Nothing here renders; dm-control reads MUJOCO_GL when an environment is first made.
     os.environ.setdefault("MUJOCO_GL", "disable")
-    try:
-        model, eval_env, n_timesteps = _build(args)
-    except (FileNotFoundError, ValueError, TypeError, gym.error.Error) as error:
-        # A user's mistake (a file, a setting, an env id): one line, no traceback.
-        raise SystemExit(f"error: {' '.join(str(error).split())}") from None
+    model, eval_env, n_timesteps = _build(args)
     env_name = args.env.replace("/", "_").replace(":", "_")
     log_folder = Path(args.log_folder or f"logs/finetune/{args.algo}_{env_name}_seed{args.seed}")
     model.set_logger(configure(str(log_folder), ["csv"]))
@@ -190,7 +266,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         eval_env, n_eval_episodes=args.eval_episodes, eval_freq=args.eval_freq, log_path=str(log_folder), verbose=1
     )
     model.learn(n_timesteps, callback=eval_callback, progress_bar=True)
-    model.save(log_folder / "final_model.zip")
+    # The plain hand-off's model is SB3's own class, which writes its zip in place.
+    with atomic_path(log_folder / "final_model.zip", suffix=".zip") as temporary:
+        model.save(temporary)
 
     mean_return, std_return = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes)
     print(f"Saved the fine-tuned {args.algo.upper()} model to {log_folder / 'final_model.zip'}")

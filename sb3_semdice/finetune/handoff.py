@@ -12,6 +12,8 @@ from __future__ import annotations
 import os
 from typing import Any, cast
 
+import gymnasium as gym
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC, TD3
@@ -84,9 +86,15 @@ def make_finetune_model(
         refuses those that make the networks differ
     :return: the initialised model: a :class:`WarmStartSAC` / :class:`WarmStartTD3` / :class:`WarmStartDDPG`
         with a warm start, whose saved zip the base class loads
+    :raises TypeError: for a ``copy_critic`` that is no bool, or a ``warm_start`` that is no WarmStart, bool or None
+    :raises ValueError: for an unknown algorithm, or an ``env`` whose spaces differ from SEMDICE's
     """
     algo_class = resolve_algo(algo)
+    _check_copy_critic(copy_critic)
+    if not isinstance(warm_start, (WarmStart, bool, np.bool_, type(None))):
+        raise TypeError(f"warm_start must be a WarmStart, True, False or None, not {warm_start!r}.")
     semdice = load_semdice(pretrained)
+    _check_env_spaces(env, semdice, algo_class.__name__)
     matching = finetune_kwargs(algo_class, semdice)
     policy_kwargs = {**matching.pop("policy_kwargs"), **kwargs.pop("policy_kwargs", {})}
     kwargs = {**matching, **kwargs, "policy_kwargs": policy_kwargs}
@@ -119,10 +127,12 @@ def init_from_semdice(
         not): its head i gets SEMDICE's head ``i % n_critics``, so one SEMDICE head fills both. The critic
         target is synced.
     :return: the model
+    :raises TypeError: for a ``copy_critic`` that is no bool
     :raises ValueError: when the spaces or the architectures differ, naming the difference and the fix
     """
     if not isinstance(model, (SAC, TD3)):
         raise ValueError(f"SEMDICE hands off to SAC or TD3 (or DDPG), not {type(model).__name__}.")
+    _check_copy_critic(copy_critic)
     semdice = load_semdice(pretrained)
     _check_compatible(model, semdice, copy_critic)
     if isinstance(model, SAC):
@@ -168,19 +178,45 @@ def _forget_optimizer_state(optimizer: th.optim.Optimizer, module: nn.Module) ->
         optimizer.state.pop(parameter, None)
 
 
+def _check_copy_critic(copy_critic: Any) -> None:
+    if not isinstance(copy_critic, (bool, np.bool_)):
+        raise TypeError(f"copy_critic must be True or False, not {copy_critic!r}.")
+
+
+def _check_env_spaces(env: GymEnv | str, semdice: SEMDICE, name: str) -> None:
+    """Refuse an environment of another domain before a model is built for it, naming both spaces."""
+    if isinstance(env, str):
+        # Made for its spaces only: the algorithm makes its own from the id, as SB3 does.
+        probe = gym.make(env)
+        observation_space, action_space = probe.observation_space, probe.action_space
+        probe.close()
+    else:
+        observation_space, action_space = env.observation_space, env.action_space
+    problems = _space_problems(semdice, observation_space, action_space, f"the {name} model's environment")
+    if problems:
+        raise ValueError("Cannot fine-tune this SEMDICE model on this environment:\n- " + "\n- ".join(problems))
+
+
+def _space_problems(
+    semdice: SEMDICE, observation_space: spaces.Space, action_space: spaces.Space, owner: str
+) -> list[str]:
+    """:return: a message for each of the spaces that differs from SEMDICE's, naming both"""
+    return [
+        f"the {kind} spaces differ: SEMDICE was pre-trained with {expected}, {owner} has {got}. "
+        "Fine-tune on a task of the pre-training domain (e.g. urlb/walker-walk-v0 after urlb/walker-pretrain-v0)."
+        for kind, expected, got in (
+            ("observation", semdice.observation_space, observation_space),
+            ("action", semdice.action_space, action_space),
+        )
+        if expected != got
+    ]
+
+
 def _check_compatible(model: SAC | TD3, semdice: SEMDICE, copy_critic: bool) -> None:
     """Raise one ValueError listing every difference that would make the copy fail or be inexact."""
     # A warm-start class takes its algorithm's arguments: name the algorithm.
     name = next(cls.__name__ for cls in type(model).__mro__ if not issubclass(cls, _WarmStartMixin))
-    problems = [
-        f"the {kind} spaces differ: SEMDICE was pre-trained with {expected}, the {name} model has {got}. "
-        "Fine-tune on a task of the pre-training domain (e.g. urlb/walker-walk-v0 after urlb/walker-pretrain-v0)."
-        for kind, expected, got in (
-            ("observation", semdice.observation_space, model.observation_space),
-            ("action", semdice.action_space, model.action_space),
-        )
-        if expected != got
-    ]
+    problems = _space_problems(semdice, model.observation_space, model.action_space, f"the {name} model")
     if isinstance(model, TD3) and semdice.use_sde:
         problems.append(
             f"SEMDICE's actor uses gSDE, whose clipped mean {name}'s actor cannot represent: "

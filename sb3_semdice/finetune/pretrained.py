@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 
 from stable_baselines3 import DDPG, SAC, TD3
 
@@ -48,26 +47,32 @@ def load_semdice(pretrained: SEMDICE | str | os.PathLike) -> SEMDICE:
     :param pretrained: a SEMDICE instance, or the path of a zip that ``SEMDICE.save`` wrote
         (with or without the ``.zip`` suffix)
     :return: the SEMDICE model; a zip's on the CPU, since the hand-off copies the weights to the model's device
+    :raises TypeError: when ``pretrained`` is neither
     :raises FileNotFoundError: when there is no such zip
     :raises ValueError: when the zip is not a whole model zip saved by SEMDICE
     """
     if isinstance(pretrained, SEMDICE):
         return pretrained
-    # SEMDICE.load checks the file; the hand-off needs the networks only: a one-transition buffer saves
-    # allocating the pre-training one.
-    with _pretrained_advice():
-        return SEMDICE.load(Path(pretrained), device="cpu", custom_objects={"buffer_size": 1})
+    if not isinstance(pretrained, (str, os.PathLike)):
+        raise TypeError(f"pretrained must be a SEMDICE model or the path of its zip, not {type(pretrained).__name__}.")
+    # The file is checked before the load, which then reports an error of its own with its traceback. The hand-off
+    # needs the networks only: a one-transition buffer saves allocating the pre-training one.
+    return SEMDICE.load(check_pretrained(pretrained), device="cpu", custom_objects={"buffer_size": 1})
 
 
 def resolve_algo(algo: str | type[SAC] | type[TD3]) -> type[SAC] | type[TD3]:
     """
     :param algo: ``"sac"``, ``"td3"``, ``"ddpg"`` or one of those classes (or a subclass)
     :return: the algorithm class
+    :raises ValueError: for any other algorithm or value
     """
     if isinstance(algo, str):
         if algo.lower() not in ALGOS:
             raise ValueError(f"Unknown algorithm {algo!r}: SEMDICE hands off to one of {', '.join(ALGOS)}.")
         return ALGOS[algo.lower()]
-    if not issubclass(algo, (SAC, TD3)):
-        raise ValueError(f"SEMDICE hands off to SAC or TD3 (or a subclass), not {algo.__name__}.")
+    if not isinstance(algo, type) or not issubclass(algo, (SAC, TD3)):
+        name = algo.__name__ if isinstance(algo, type) else repr(algo)
+        raise ValueError(
+            f"SEMDICE hands off to SAC or TD3 (or a subclass), not {name}: pass algo='sac', 'td3', 'ddpg' or the class."
+        )
     return algo

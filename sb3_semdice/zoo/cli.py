@@ -9,17 +9,27 @@ import runpy
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
-import gymnasium as gym
 import mujoco
 import rl_zoo3.enjoy
 import rl_zoo3.train
 from rl_zoo3.utils import ALGOS
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
-from sb3_semdice.finetune.cli import add_warm_start_arguments, warm_start_from_args
-from sb3_semdice.finetune.hyperparams import shipped_conf_file, shipped_file
+from sb3_semdice.finetune.cli import HYPERPARAMS_FLAG, SettingsAction, add_warm_start_arguments, warm_start_from_args
+from sb3_semdice.finetune.errors import module_file, one_line_mistakes
+from sb3_semdice.finetune.hyperparams import (
+    ZOO_KEYS,
+    check_algorithm_settings,
+    check_entry,
+    check_n_timesteps,
+    entry_key,
+    read_entries,
+    shipped_conf_file,
+    shipped_file,
+)
 from sb3_semdice.finetune.warm_start import WarmStart
 from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
@@ -40,9 +50,9 @@ Each takes rl_zoo3's own arguments: `{PROG} train --help` lists them.
   enjoy         rl_zoo3.enjoy
   record_video  rl_zoo3.record_video (headless: MUJOCO_GL=egl for the URLB ids)
 """
-# What a wrong argument, file or environment raises: printed as one line, without a traceback
-# (rl_zoo3 checks its own arguments, such as a missing log folder, with assert).
-USER_ERRORS = (ValueError, TypeError, AssertionError, FileNotFoundError, FloatingPointError, gym.error.Error)
+# The rl_zoo3 scripts that the commands run, whose raise and assert statements check the user's arguments (such as
+# a missing log folder): what they refuse is printed as one line, as sb3-semdice's own checks are.
+RL_ZOO_SCRIPTS = ("rl_zoo3.train", "rl_zoo3.enjoy", "rl_zoo3.record_video", "rl_zoo3.exp_manager", "rl_zoo3.utils")
 
 TRAIN_FLAGS_HELP = """sb3-semdice's flags (then rl_zoo3's):
   --pretrained PATH  zip of a pre-trained SEMDICE model: the SAC/TD3/DDPG model is initialised from it
@@ -88,6 +98,57 @@ def with_default_conf(argv: Sequence[str]) -> list[str]:
     known, _ = parser.parse_known_args(argv)
     conf = default_conf_file(known.algo, known.env)
     return list(argv) if conf is None else ["-conf", conf, *argv]
+
+
+class _CheckingParser(argparse.ArgumentParser):
+    """A parser of some of rl_zoo3's flags, whose errors are a user's mistake (one line), not argparse's exit."""
+
+    def error(self, message: str) -> NoReturn:
+        raise ValueError(message)
+
+
+def check_zoo_flags(argv: Sequence[str]) -> None:
+    """
+    Refuse, before rl_zoo3 runs, the values of its train flags that it would take silently or fail on with a
+    traceback: ``-n`` <= 0 (rl_zoo3 then trains the file's budget), ``--eval-episodes`` <= 0, ``KEY:VALUE`` settings
+    it cannot read or that are no argument of the algorithm, a missing or malformed yml ``-conf`` file.
+
+    :param argv: rl_zoo3 train arguments, with the ``-conf`` file
+    :raises ValueError: naming the flag and what it takes
+    """
+    parser = _CheckingParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("-n", "--n-timesteps", type=int)
+    parser.add_argument("--eval-episodes", type=int)
+    parser.add_argument("--algo", default="ppo")
+    parser.add_argument("--env", default="CartPole-v1")
+    parser.add_argument("-conf", "--conf-file")
+    for flags in (("-params", "--hyperparams"), ("--env-kwargs",), ("--eval-env-kwargs",)):
+        parser.add_argument(*flags, nargs="+", action=SettingsAction, default={})
+    known, _ = parser.parse_known_args(argv)
+    if known.n_timesteps is not None and known.n_timesteps < 1:
+        raise ValueError(
+            f"-n/--n-timesteps must be >= 1, got {known.n_timesteps}: leave it out to train for the hyperparameter "
+            "file's n_timesteps."
+        )
+    if known.eval_episodes is not None and known.eval_episodes < 1:
+        raise ValueError(f"--eval-episodes must be >= 1, got {known.eval_episodes}.")
+    if "n_timesteps" in known.hyperparams:
+        check_n_timesteps(known.hyperparams["n_timesteps"], HYPERPARAMS_FLAG)
+    if known.algo in ALGOS:
+        settings = {key: value for key, value in known.hyperparams.items() if key not in ZOO_KEYS}
+        check_algorithm_settings(ALGOS[known.algo], settings, settings, HYPERPARAMS_FLAG)
+    if known.conf_file is not None and known.conf_file.endswith((".yml", ".yaml")):
+        _check_conf_file(Path(known.conf_file), known.env)
+
+
+def _check_conf_file(path: Path, env_id: str) -> None:
+    """Refuse a missing yml file, and the entry that applies to ``env_id`` when it is malformed."""
+    if not path.is_file():
+        raise ValueError(f"-conf {path}: no such file; pass an rl_zoo3-format yml file.")
+    entries = read_entries(path)
+    key = entry_key(entries, env_id.split(":")[-1])
+    if key is not None:
+        check_entry(entries, key, path)
 
 
 @contextmanager
@@ -159,14 +220,15 @@ def train(argv: Sequence[str]) -> None:
     add_warm_start_arguments(parser)
     ours, rest = parser.parse_known_args(argv)
     if ours.copy_critic and ours.pretrained is None:
-        raise SystemExit("error: --copy-critic needs --pretrained PATH.")
+        raise ValueError("--copy-critic needs --pretrained PATH.")
     warm_start = warm_start_from_args(ours)
     if ours.pretrained is None and (ours.no_warm_start or warm_start != WarmStart()):
-        raise SystemExit("error: the warm-start flags need --pretrained PATH.")
+        raise ValueError("the warm-start flags need --pretrained PATH.")
     if "-h" in rest or "--help" in rest:
         print(TRAIN_FLAGS_HELP)
     else:
         rest = with_default_conf(rest)
+        check_zoo_flags(rest)
     # Training never renders; dm-control reads MUJOCO_GL when the first URLB environment is made.
     os.environ.setdefault("MUJOCO_GL", "disable")
     manager = functools.partial(
@@ -224,8 +286,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     if command not in COMMANDS:
         raise SystemExit(f"{USAGE}\nerror: unknown command {command!r}; choose one of {', '.join(COMMANDS)}.")
     register()
-    try:
+    # A user's mistake ends in one line, anything else with its traceback.
+    with one_line_mistakes(f"{PROG} {command}: ", [module_file(name) for name in RL_ZOO_SCRIPTS]):
         COMMANDS[command](rest)
-    except USER_ERRORS as error:
-        # SystemExit prints its message to stderr and exits with status 1.
-        raise SystemExit(f"{PROG} {command}: error: {' '.join(str(error).split())}") from None

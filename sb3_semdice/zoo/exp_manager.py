@@ -3,21 +3,26 @@
 from __future__ import annotations
 
 import functools
+import inspect
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
 from typing import Any
 
+import optuna
 import rl_zoo3.exp_manager
 from rl_zoo3.exp_manager import ExperimentManager
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from sb3_semdice.common.validation import is_int
 from sb3_semdice.evaluation import EntropyEvalCallback
 from sb3_semdice.finetune.handoff import init_from_semdice
 from sb3_semdice.finetune.pretrained import ALGOS as FINETUNE_ALGOS
 from sb3_semdice.finetune.pretrained import check_pretrained
 from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
+from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.callbacks import EntropyTrialEvalCallback, entropy_scale, single_env, states_per_evaluation
+from sb3_semdice.zoo.hyperparams_opt import MAX_BATCH_SIZE
 from sb3_semdice.zoo.registration import ALGO
 
 
@@ -32,9 +37,34 @@ def _entropy_trial_evaluation() -> Iterator[None]:
         rl_zoo3.exp_manager.TrialEvalCallback = original  # type: ignore[misc]
 
 
+@contextmanager
+def _closed_storage(url: str | None) -> Iterator[None]:
+    """
+    Have rl_zoo3's study use a database storage made here from its ``--storage`` URL, and close its connections
+    (dispose of its SQLAlchemy engine) when the block ends: rl_zoo3 hands optuna the URL, whose storage keeps a pool of
+    connections open as long as the process runs. A journal file (``.log``) or no storage is left to rl_zoo3.
+    """
+    if url is None or url.endswith(".log"):
+        yield
+        return
+    storage = optuna.storages.RDBStorage(url)
+    create_study = optuna.create_study
+
+    def create_study_on_storage(*args: Any, **kwargs: Any) -> optuna.Study:
+        return create_study(*args, **{**kwargs, "storage": storage})
+
+    optuna.create_study = create_study_on_storage
+    try:
+        yield
+    finally:
+        optuna.create_study = create_study
+        storage.engine.dispose()
+
+
 class SEMDICEExperimentManager(ExperimentManager):
     """
-    rl_zoo3's experiment manager with two changes, and none for other algorithms otherwise:
+    rl_zoo3's experiment manager with two changes, and none for other algorithms otherwise
+    (but that a ``--storage`` database's connections are closed when tuning ends):
 
     * SEMDICE is evaluated by the state entropy of its policy, never by reward: ``--eval-freq``
       runs :class:`~sb3_semdice.evaluation.EntropyEvalCallback` (``eval/state_entropy``, with
@@ -115,12 +145,28 @@ class SEMDICEExperimentManager(ExperimentManager):
         else:
             with self._warm_start_algorithm():
                 results = super().setup_experiment()
+        if self.algo == ALGO and self.optimize_hyperparameters:
+            self._check_buffer_holds_the_batches()
         if results is not None and self.pretrained is not None:
             model, _ = results
             init_from_semdice(model, self.pretrained, copy_critic=self.copy_critic)  # type: ignore[arg-type]
             print(f"Initialised the {self.algo.upper()} actor from {self.pretrained}")
             print(f"Warm start: {self.warm_start if self.warm_start is not None else 'off (plain hand-off)'}")
         return results
+
+    def _check_buffer_holds_the_batches(self) -> None:
+        """
+        Refuse to tune with a replay buffer smaller than the largest batch the sampler draws: those trials would
+        train on duplicated samples, which the k-NN masks out, so their batch_size would not be the one they report.
+        """
+        default = inspect.signature(SEMDICE).parameters["buffer_size"].default
+        buffer_size = self._hyperparams.get("buffer_size", default)
+        # A buffer_size of another type is SEMDICE's to refuse, naming it.
+        if is_int(buffer_size) and buffer_size < MAX_BATCH_SIZE:
+            raise ValueError(
+                f"-optimize samples batch_size up to {MAX_BATCH_SIZE}, more than buffer_size={buffer_size}: pass "
+                f"--hyperparams buffer_size:{MAX_BATCH_SIZE} (or more)."
+            )
 
     def create_callbacks(self) -> None:
         if self.algo != ALGO:
@@ -147,9 +193,10 @@ class SEMDICEExperimentManager(ExperimentManager):
             )
 
     def hyperparameters_optimization(self) -> None:
-        if self.algo != ALGO:
-            super().hyperparameters_optimization()
-            return
-        # Around the whole study, so that the trials of --n-jobs threads all see the swap.
-        with _entropy_trial_evaluation():
-            super().hyperparameters_optimization()
+        with _closed_storage(self.storage):
+            if self.algo != ALGO:
+                super().hyperparameters_optimization()
+                return
+            # Around the whole study, so that the trials of --n-jobs threads all see the swap.
+            with _entropy_trial_evaluation():
+                super().hyperparameters_optimization()

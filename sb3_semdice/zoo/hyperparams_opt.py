@@ -9,6 +9,9 @@ import optuna
 # Hidden width of the actor, the Q head(s) and the nu/mu state networks (two layers each).
 NET_WIDTHS = (64, 128, 256, 512)
 ENT_COEFS = ("auto", "0.001", "0.01", "0.1")
+# Batch sizes are drawn as 2**6 = 64 to 2**10 = 1024 (the paper's size): always above the largest knn_k.
+BATCH_SIZE_POWS = (6, 10)
+MAX_BATCH_SIZE = 2 ** BATCH_SIZE_POWS[1]
 
 
 def sample_semdice_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
@@ -28,8 +31,7 @@ def sample_semdice_params(trial: optuna.Trial, n_actions: int, n_envs: int, addi
     :return: keyword arguments of ``SEMDICE``
     """
     one_minus_gamma = trial.suggest_float("one_minus_gamma", 1e-3, 0.05, log=True)
-    # From 2**6 = 64 to 2**10 = 1024 (the paper's size): always above the largest knn_k.
-    batch_size_pow = trial.suggest_int("batch_size_pow", 6, 10)
+    batch_size_pow = trial.suggest_int("batch_size_pow", *BATCH_SIZE_POWS)
     trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
     trial.suggest_int("train_freq", 1, 4)
     trial.suggest_float("alpha", 0.05, 5.0, log=True)
