@@ -108,12 +108,14 @@ def resolve_scale(scale: ScaleSpec, env: gym.Env | str, obs_dim: int) -> np.ndar
     :param obs_dim: Size of the flattened observations.
     :return: The scale, shape [obs_dim].
     """
-    scale = named_scale(scale, env)
-    if isinstance(scale, str):
-        if scale == "none":
+    named = named_scale(scale, env)
+    if named is None:  # named_scale keeps None only when it is given no env
+        raise ValueError("scale=None needs the environment whose domain names the scale.")
+    if isinstance(named, str):
+        if named == "none":
             return np.ones(obs_dim)
-        scale = load_entropy_scales()["domains"][scale]["scale"]
-    values = scale_values(scale)
+        named = load_entropy_scales()["domains"][named]["scale"]
+    values = scale_values(named)
     if values.ndim == 0:
         values = np.full(obs_dim, float(values))
     if values.shape != (obs_dim,):

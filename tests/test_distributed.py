@@ -80,8 +80,8 @@ def _machine_postgres() -> Iterator[str]:
         yield f"postgresql+psycopg://semdice@127.0.0.1:{port}/study"
     finally:
         if server is not None:
-            # PostgreSQL's immediate shutdown (the data goes with the folder): SIGTERM would wait for every client.
-            server.send_signal(signal.SIGQUIT)
+            # PostgreSQL's fast shutdown: it ends the sessions of any client still connected, then stops.
+            server.send_signal(signal.SIGINT)
             server.wait(timeout=30)
         shutil.rmtree(folder, ignore_errors=True)
 
@@ -142,15 +142,20 @@ def test_two_workers_share_one_postgresql_study(postgres_url, tmp_path):
         assert worker.returncode == 0, output[-3000:]
 
     n_trials = int(command[command.index("--n-trials") + 1])
-    study = optuna.load_study(study_name=study_name, storage=postgres_url)
-    assert sorted(trial.number for trial in study.trials) == list(range(2 * n_trials))
-    assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials)
-    assert all(trial.user_attrs["objective"] == "state_entropy" for trial in study.trials)
+    storage = optuna.storages.RDBStorage(postgres_url)
+    try:
+        trials = optuna.load_study(study_name=study_name, storage=storage).trials
+    finally:
+        # The engine's pooled connection would keep the server waiting for a client that never leaves.
+        storage.engine.dispose()
+    assert sorted(trial.number for trial in trials) == list(range(2 * n_trials))
+    assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in trials)
+    assert all(trial.user_attrs["objective"] == "state_entropy" for trial in trials)
     # Each worker finished its own trials, and no trial was run by both.
     finished = [{int(number) for number in re.findall(r"Trial (\d+) finished", output)} for output in outputs]
     assert [len(numbers) for numbers in finished] == [n_trials, n_trials]
     assert not finished[0] & finished[1]
-    assert finished[0] | finished[1] == {trial.number for trial in study.trials}
+    assert finished[0] | finished[1] == {trial.number for trial in trials}
 
 
 def _merge_many(path: Path, worker: int) -> None:

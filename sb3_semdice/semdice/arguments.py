@@ -206,11 +206,20 @@ def check_model_arguments(model: SEMDICE) -> None:
 
 
 def check_schedule(learning_rate: Any, train_freq: Any, gradient_steps: Any) -> None:
-    """Refuse a learning rate that is not a finite float > 0 (a schedule's, at the start), and update frequencies."""
+    """
+    Refuse a learning rate that is not a finite float >= 0 (a schedule's, at the start), and bad update frequencies.
+    A rate of 0 trains nothing, which is what playback wants: RL Zoo's ``enjoy`` loads with ``learning_rate=0``.
+    """
     if callable(learning_rate):
         faults.check_learning_rate(learning_rate, 1.0)
     else:
-        _check_positive(learning_rate, "learning_rate", fix="pass a float such as 3e-4, or a schedule of the progress")
+        if not is_real(learning_rate):
+            raise TypeError(
+                f"learning_rate must be a float or a schedule of the progress, got {learning_rate!r}: pass a float "
+                "such as 3e-4."
+            )
+        if not (math.isfinite(learning_rate) and learning_rate >= 0):
+            raise ValueError(f"learning_rate must be >= 0 and finite, got {learning_rate}: pass a float such as 3e-4.")
     frequency, unit = (
         train_freq if isinstance(train_freq, (tuple, list)) and len(train_freq) == 2 else (train_freq, "step")
     )
