@@ -2,12 +2,14 @@
 Fine-tuning from SEMDICE: hand a pre-trained SEMDICE actor to an ordinary SB3 ``SAC``, ``TD3`` or ``DDPG``
 for a downstream task (:mod:`~sb3_semdice.finetune.handoff`), warm-start it
 (:mod:`~sb3_semdice.finetune.warm_start`), with the settings of sb3-semdice's hyperparameter files
-(:mod:`~sb3_semdice.finetune.hyperparams`), from Python or the command line (:mod:`~sb3_semdice.finetune.cli`)::
+(:mod:`~sb3_semdice.finetune.hyperparams`), or let the critic choose between the pre-trained actor and a learner
+(:mod:`~sb3_semdice.finetune.expansion`), from Python or the command line (:mod:`~sb3_semdice.finetune.cli`)::
 
     python -m sb3_semdice.finetune --pretrained semdice_walker.zip --algo sac --env urlb/walker-walk-v0 -n 100000
 """
 
 from sb3_semdice.finetune.cli import add_warm_start_arguments, main, parse_args, warm_start_from_args
+from sb3_semdice.finetune.expansion import ExpansionSAC
 from sb3_semdice.finetune.handoff import finetune_kwargs, init_from_semdice, make_finetune_model
 from sb3_semdice.finetune.hyperparams import algorithm_kwargs, hyperparams_folder, read_hyperparams
 from sb3_semdice.finetune.pretrained import ALGOS, check_pretrained, load_semdice, resolve_algo
@@ -25,6 +27,7 @@ __all__ = [
     "ALGOS",
     "ANCHORS",
     "WARM_START_CLASSES",
+    "ExpansionSAC",
     "WarmStart",
     "WarmStartDDPG",
     "WarmStartSAC",
