@@ -112,6 +112,9 @@ CONSTRUCTOR_CASES = [
     (_policy(optimizer_kwargs={"eps": math.nan}), ValueError, r"\['eps'\] must be finite and >= 0, got nan"),
     (_policy(optimizer_kwargs={"weight_decay": -1.0}), ValueError, r"\['weight_decay'\] must be finite and >= 0"),
     (_policy(optimizer_kwargs=[1]), TypeError, r"policy_kwargs\['optimizer_kwargs'\] must be a dict or None"),
+    (_policy(net_arch=[-1]), ValueError, r"net_arch must be a list of positive ints .* got \[-1\]"),
+    (_policy(net_arch={"pi": [8], "vf": [8]}), ValueError, r"net_arch must be .* under 'pi' and 'qf'"),
+    (dict(replay_buffer_kwargs={"foo": 1}), TypeError, r"replay_buffer_kwargs \['foo'\] are not arguments of"),
 ]
 
 
@@ -272,3 +275,17 @@ def test_schedules_that_reach_a_rate_of_zero_train(schedule):
     model = SEMDICE("MlpPolicy", ENV, **{**MINIMAL, "learning_rate": schedule})
     model.learn(70)
     assert model._n_updates == 6
+
+
+@pytest.mark.parametrize(
+    ("total_timesteps", "error", "message"),
+    [(-5, ValueError, "total_timesteps must be >= 1, got -5"), ("100", TypeError, "total_timesteps must be an int")],
+)
+def test_learn_refuses_a_budget_that_is_no_number_of_steps(total_timesteps, error, message):
+    with pytest.raises(error, match=message):
+        SEMDICE("MlpPolicy", ENV, **MINIMAL).learn(total_timesteps)
+
+
+def test_a_model_without_an_environment_is_refused_naming_the_env():
+    with pytest.raises(ValueError, match="SEMDICE needs an environment to learn from: pass env="):
+        SEMDICE("MlpPolicy", None, **MINIMAL)

@@ -9,6 +9,7 @@ all.
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import warnings
@@ -23,7 +24,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.torch_layers import FlattenExtractor
 
-from sb3_semdice.common.buffers import _EpisodeStartTracker
+from sb3_semdice.common.buffers import DICEReplayBuffer, _EpisodeStartTracker
 from sb3_semdice.common.divergences import get_f_divergence
 from sb3_semdice.common.torch_layers import FlattenDictExtractor
 from sb3_semdice.common.validation import is_int, is_real
@@ -159,8 +160,17 @@ def check_penalties(nu_grad_penalty: Any, mu_grad_penalty: Any, grad_penalty_thr
         )
 
 
-def check_base_arguments(policy_kwargs: Any, verbose: Any, device: Any) -> None:
-    """Refuse the arguments that SB3's constructor reads before SEMDICE can check anything, where it fails unclearly."""
+def check_base_arguments(env: Any, build: bool, policy_kwargs: Any, verbose: Any, device: Any) -> None:
+    """
+    Refuse the arguments that SB3's constructor reads before SEMDICE can check anything, where it fails unclearly.
+
+    :param build: Whether the constructor builds the model (``_init_setup_model``), which needs the env's spaces.
+    """
+    if env is None and build:
+        raise ValueError(
+            "SEMDICE needs an environment to learn from: pass env= a gymnasium env, a VecEnv or a registered env id "
+            "(only SEMDICE.load builds a model without one)."
+        )
     if not (policy_kwargs is None or isinstance(policy_kwargs, dict)):
         raise TypeError(f"policy_kwargs must be a dict or None, got {policy_kwargs!r}.")
     _check_int(verbose, "verbose", minimum=0)
@@ -264,6 +274,14 @@ def check_replay_buffer(
         )
     if not (replay_buffer_kwargs is None or isinstance(replay_buffer_kwargs, dict)):
         raise TypeError(f"replay_buffer_kwargs must be a dict or None, got {replay_buffer_kwargs!r}.")
+    buffer_class = replay_buffer_class or DICEReplayBuffer
+    accepted = _keyword_arguments(buffer_class)
+    unknown = sorted(set(replay_buffer_kwargs or {}) - accepted) if accepted is not None else []
+    if unknown:
+        raise TypeError(
+            f"replay_buffer_kwargs {unknown} are not arguments of {buffer_class.__name__}: it takes "
+            f"{', '.join(sorted(accepted - {'self'}))}."  # type: ignore[operator]
+        )
     if initial_state != "p0":
         return
     if replay_buffer_class is not None and not issubclass(replay_buffer_class, _EpisodeStartTracker):
@@ -275,6 +293,20 @@ def check_replay_buffer(
         raise ValueError(
             'initial_state="p0" reads the episodes\' first observations: do not pass store_initial_observations=False.'
         )
+
+
+def _keyword_arguments(cls: type) -> set[str] | None:
+    """:return: the keyword arguments of ``cls``'s constructor and of the bases its ``**kwargs`` go to (None: any)"""
+    names: set[str] = set()
+    for base in cls.__mro__:
+        if "__init__" not in vars(base):
+            continue
+        parameters = inspect.signature(vars(base)["__init__"]).parameters.values()
+        variadic = (inspect.Parameter.VAR_KEYWORD, inspect.Parameter.VAR_POSITIONAL)
+        names |= {parameter.name for parameter in parameters if parameter.kind not in variadic}
+        if not any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters):
+            return names
+    return None
 
 
 def _check_coefficient(value: Any, name: str) -> None:
@@ -346,9 +378,26 @@ def check_action_space(action_space: spaces.Space | None, error: AssertionError)
         ) from error
 
 
+def _check_net_arch(net_arch: Any) -> None:
+    """Refuse a ``net_arch`` that is not SB3's: ``None``, a list of layer sizes, or a dict of lists (``pi``, ``qf``)."""
+    layers = net_arch.values() if isinstance(net_arch, dict) else [net_arch]
+    valid = net_arch is None or (
+        (not isinstance(net_arch, dict) or set(net_arch) <= {"pi", "qf"})
+        and all(
+            isinstance(sizes, (list, tuple)) and all(is_int(width) and width > 0 for width in sizes) for sizes in layers
+        )
+    )
+    if not valid:
+        raise ValueError(
+            "net_arch must be a list of positive ints (the hidden layer sizes of the actor and the Q networks) or a "
+            f"dict with lists under 'pi' and 'qf', got {net_arch!r}."
+        )
+
+
 def check_policy_arguments(
     observation_space: spaces.Space,
     features_extractor_class: type,
+    net_arch: Any,
     state_net_arch: Any,
     n_critics: Any,
     actor_std: Any,
@@ -362,6 +411,7 @@ def check_policy_arguments(
     """
     _check_observation_space(observation_space, features_extractor_class)
     _check_optimizer_kwargs(optimizer_kwargs)
+    _check_net_arch(net_arch)
     if state_net_arch is not None and not (
         isinstance(state_net_arch, (list, tuple))
         and len(state_net_arch) > 0
@@ -416,7 +466,11 @@ def _check_observation_space(observation_space: spaces.Space, features_extractor
 def warn_if_no_update(
     total_timesteps: int, reset_num_timesteps: bool, num_timesteps: int, learning_starts: int
 ) -> None:
-    """Warn when a call to ``learn`` ends before the first update, which leaves the policy as it was."""
+    """
+    Refuse a ``total_timesteps`` that is not a positive int, and warn when a call to ``learn`` ends before the first
+    update, which leaves the policy as it was.
+    """
+    _check_int(total_timesteps, "total_timesteps", minimum=1)
     last_step = total_timesteps + (0 if reset_num_timesteps else num_timesteps)
     if last_step <= learning_starts:
         warnings.warn(

@@ -291,7 +291,14 @@ class SEMDICEPolicy(SACPolicy):
         if actor_std == "auto":
             actor_std = None if use_sde else DEFAULT_ACTOR_STD
         check_policy_arguments(
-            observation_space, features_extractor_class, state_net_arch, n_critics, actor_std, use_sde, optimizer_kwargs
+            observation_space,
+            features_extractor_class,
+            net_arch,
+            state_net_arch,
+            n_critics,
+            actor_std,
+            use_sde,
+            optimizer_kwargs,
         )
         assert not isinstance(actor_std, str)  # check_policy_arguments refused any other string
         self.actor_std = actor_std

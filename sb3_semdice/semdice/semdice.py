@@ -141,7 +141,8 @@ class SEMDICE(serialization.SEMDICEFiles):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        arguments.check_base_arguments(policy_kwargs, verbose, device)  # the rest, in _setup_model
+        # The other arguments are checked in _setup_model, which a loaded model runs too.
+        arguments.check_base_arguments(env, _init_setup_model, policy_kwargs, verbose, device)
         try:
             super().__init__(
                 policy,
