@@ -318,6 +318,8 @@ def collect_states(
     env = _make_env(env)
     try:
         bound = episode_bound(env, max_episode_steps)
+        if hasattr(model, "observation_space") and hasattr(model, "action_space"):
+            _check_spaces(env, model, "The environment")
         if is_random:
             model = RandomPolicy(env.action_space, seed=seed)
         device = th.device(getattr(model, "device", "cpu"))
@@ -433,15 +435,19 @@ def _check_callback_arguments(
             raise TypeError(f"{name} must be a folder (a str or path) or None, got {folder!r}.")
 
 
-def _check_spaces(eval_env: gym.Env, model: Any) -> None:
-    """Refuse an evaluation environment whose spaces are not the model's: its policy could not act in it."""
+def _check_spaces(eval_env: gym.Env, model: Any, role: str) -> None:
+    """
+    Refuse an evaluation environment whose spaces are not the model's: its policy could not act in it.
+
+    :param role: What the environment is, for the message (e.g. ``"EntropyEvalCallback's evaluation environment"``).
+    """
     for name in ("observation", "action"):
         mine, theirs = getattr(eval_env, f"{name}_space"), getattr(model, f"{name}_space")
         # SB3 trains on channel-first images (VecTransposeImage) and its predict transposes a channel-last one.
         transposed = is_image_space(mine) and VecTransposeImage.transpose_space(mine) == theirs
         if mine != theirs and not transposed:
             raise ValueError(
-                f"EntropyEvalCallback's evaluation environment {env_name(eval_env)} has the {name} space {mine}, "
+                f"{role} {env_name(eval_env)} has the {name} space {mine}, "
                 f"the model's is {theirs}: evaluate on an environment like the one the model trains on."
             )
 
@@ -531,7 +537,7 @@ class EntropyEvalCallback(BaseCallback):
             spec = spec.id
         self._owns_env = isinstance(spec, str)
         self.eval_env = _make_env(spec, self.env_kwargs) if isinstance(spec, str) else spec
-        _check_spaces(self.eval_env, self.model)
+        _check_spaces(self.eval_env, self.model, "EntropyEvalCallback's evaluation environment")
         resolve_scale(self.scale, self.eval_env, spaces.flatdim(self.eval_env.observation_space))
         for folder in (self.best_model_save_path, self.log_path):
             if folder is not None:

@@ -333,3 +333,9 @@ def test_a_pickle_that_is_no_replay_buffer_leaves_the_buffer_in_place(tmp_path):
     with pytest.raises(AssertionError, match="must inherit from ReplayBuffer"):
         model.load_replay_buffer(tmp_path / "not_a_buffer.pkl")
     assert model.replay_buffer is previous
+
+
+def test_loading_a_missing_replay_buffer_names_the_path_as_given(tmp_path):
+    model = SEMDICE("MlpPolicy", "Pendulum-v1", **MINIMAL)
+    with pytest.raises(FileNotFoundError, match=r"No replay buffer at '.*buffer.pkl' \(nor at '.*buffer.pkl.pkl'\)"):
+        model.load_replay_buffer(tmp_path / "buffer.pkl")

@@ -217,6 +217,11 @@ class SEMDICEFiles(OffPolicyAlgorithm):
     initial_state: str
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        if isinstance(path, (str, pathlib.Path)) and not any(
+            os.path.isfile(name) for name in (os.fspath(path), f"{os.fspath(path)}.pkl")
+        ):
+            # SB3 would name only the path with ".pkl" appended.
+            raise FileNotFoundError(f"No replay buffer at {os.fspath(path)!r} (nor at {os.fspath(path) + '.pkl'!r}).")
         previous = self.replay_buffer
         try:
             super().load_replay_buffer(path, truncate_last_traj)
