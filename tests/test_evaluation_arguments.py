@@ -212,7 +212,6 @@ def test_entropy_callback_refuses_arguments_at_construction(kwargs, error, messa
 
 def test_state_entropy_refuses_an_environment_of_other_spaces_naming_both():
     model = SAC("MlpPolicy", ENV, learning_starts=10, policy_kwargs=dict(net_arch=[8]))
-    with pytest.raises(ValueError, match=r"The environment MountainCarContinuous-v0 has the observation space .*model"):
-        ValueError, match=r"The environment MountainCarContinuous-v0 has the observation space .*model's"
-    ):
+    message = r"The environment MountainCarContinuous-v0 has the observation space .*, the model's is"
+    with pytest.raises(ValueError, match=message):
         state_entropy(model, "MountainCarContinuous-v0", n_states=100, scale="none")
