@@ -10,7 +10,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 
 from sb3_semdice import SEMDICE
-from sb3_semdice.finetune import finetune_kwargs
+from sb3_semdice.finetune import finetune_kwargs, make_finetune_model
 from sb3_semdice.finetune.expansion import ExpansionSAC, prior_probability
 
 
@@ -146,3 +146,29 @@ def test_bad_inverse_temperature_is_named():
     kwargs["policy_kwargs"]["inverse_temperature"] = -1.0
     with pytest.raises(ValueError, match="inverse_temperature must be a number >= 0"):
         ExpansionSAC(env=MoveRightEnv(), pretrained=prior, **kwargs)
+
+
+def test_make_finetune_model_builds_policy_expansion_on_request(tmp_path):
+    prior = constant_prior(0.5)
+    prior.save(tmp_path / "prior")
+    model = make_finetune_model(
+        "sac", MoveRightEnv(), tmp_path / "prior.zip", expansion={"learner": "prior", "inverse_temperature": 2.0}
+    )
+    assert isinstance(model, ExpansionSAC) and model.policy.inverse_temperature == 2.0
+    th.testing.assert_close(model.policy.prior.mu.bias, prior.actor.mu.bias)
+    th.testing.assert_close(model.actor.mu.bias, prior.actor.mu.bias)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        (dict(algo="td3", expansion=True), ValueError, "Policy expansion is built on SAC, not TD3"),
+        (dict(expansion=True, copy_critic=True), ValueError, "replaces the warm start and copies no critic"),
+        (dict(expansion={"temperature": 1.0}), ValueError, r"Unknown expansion settings \['temperature'\]"),
+        (dict(expansion="yes"), TypeError, "expansion must be True, False, None or a dict"),
+    ],
+)
+def test_make_finetune_model_refuses_expansion_it_cannot_build(kwargs, error, match):
+    kwargs = {"algo": "sac", **kwargs}
+    with pytest.raises(error, match=match):
+        make_finetune_model(kwargs.pop("algo"), MoveRightEnv(), constant_prior(0.5), **kwargs)

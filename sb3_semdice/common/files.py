@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import tempfile
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 
 def _umask() -> int:
@@ -51,3 +55,48 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """
     with atomic_path(path) as temporary:
         temporary.write_text(text)
+
+
+def save_atomically(write: Callable[[Any], None], path: str | os.PathLike[str] | io.IOBase, suffix: str) -> None:
+    """
+    ``write(path)`` through :func:`atomic_path`, for SB3's writers: the temporary file replaces the file that SB3
+    would write (``suffix`` added to a path that has none, ``_2`` appended to a folder's name, with SB3's warning)
+    only once it is whole. A file object is written to as it is.
+
+    :param write: SB3's writer (``model.save``, ``model.save_replay_buffer``), given the temporary path.
+    :param path: Where the caller asked to write.
+    :param suffix: The suffix SB3's writer adds to a path that has none (``"zip"``, ``"pkl"``).
+    """
+    if isinstance(path, io.IOBase):
+        write(path)
+        return
+    target = Path(path)
+    if target.suffix == "":
+        target = Path(f"{target}.{suffix}")
+    if target.is_dir():
+        warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2", stacklevel=3)
+        target = Path(f"{target}_2")
+    with atomic_path(target, suffix=f".{suffix}") as temporary:
+        write(temporary)
+
+
+class AtomicSave:
+    """
+    A mixin for SB3 algorithms whose ``save`` goes through :func:`save_atomically`: a failed save (a full disk, a
+    file-size limit) leaves the model that was saved there before as it was. Put it before the algorithm's class.
+    """
+
+    def save(
+        self,
+        path: str | os.PathLike[str] | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        SB3's ``save``: a path without a suffix gets ``.zip``; a failed write leaves the file as it was.
+
+        :param path: The zip to write, or a file object.
+        :param exclude: Attributes not to save (SB3's ``exclude``).
+        :param include: Attributes to save that would be excluded (SB3's ``include``).
+        """
+        save_atomically(partial(super().save, exclude=exclude, include=include), path, suffix="zip")  # type: ignore[misc]

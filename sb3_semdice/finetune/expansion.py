@@ -23,6 +23,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, PyTorchObs
 from stable_baselines3.sac.policies import MultiInputPolicy, SACPolicy
 
+from sb3_semdice.common.files import AtomicSave
 from sb3_semdice.common.validation import is_real
 from sb3_semdice.finetune.pretrained import load_semdice
 from sb3_semdice.semdice import SEMDICE
@@ -125,7 +126,7 @@ class MultiInputExpansionPolicy(ExpansionPolicy, MultiInputPolicy):
     """:class:`ExpansionPolicy` for Dict observations (SAC's ``MultiInputPolicy``)."""
 
 
-class ExpansionSAC(SAC):
+class ExpansionSAC(AtomicSave, SAC):
     """
     SB3's SAC with policy expansion (:class:`ExpansionPolicy`): the pre-trained actor stays frozen beside SAC's
     actor and the critic chooses between their proposals in every state. SAC's updates are unchanged: the learner

@@ -24,8 +24,9 @@ from torch import nn
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids that make_finetune_model and the CLI take)
 from sb3_semdice.common.buffers import DictDICEReplayBuffer
+from sb3_semdice.finetune.expansion import ExpansionSAC
 from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
-from sb3_semdice.finetune.warm_start import WarmStart, _WarmStartMixin, warm_start_class
+from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
 from sb3_semdice.semdice import SEMDICE
 
 # Settings that the algorithm, not the policy, passes on: they are fixed by an algorithm argument.
@@ -68,6 +69,7 @@ def make_finetune_model(
     pretrained: SEMDICE | str | os.PathLike,
     copy_critic: bool = False,
     warm_start: WarmStart | bool | None = True,
+    expansion: bool | dict[str, Any] | None = None,
     **kwargs: Any,
 ) -> SAC | TD3:
     """
@@ -81,11 +83,14 @@ def make_finetune_model(
     :param warm_start: ``True`` for :class:`WarmStart`'s defaults, a :class:`WarmStart`, or ``False`` / ``None``
         for the plain hand-off: the algorithm's own class,
         which starts with SB3's uniform warm-up and settings
+    :param expansion: policy expansion instead of the warm start (SAC only, :class:`ExpansionSAC`): ``True`` for
+        its defaults, or a dict of its settings (``learner``, ``policy_warmup``, ``inverse_temperature``,
+        ``normalize_q``); the pre-trained actor is then the frozen prior, not the learner's start
     :param kwargs: further arguments of the algorithm (``learning_rate``, ``seed``, ``device``, ...);
         entries of ``policy_kwargs`` override the architecture read from SEMDICE, and the hand-off
         refuses those that make the networks differ
     :return: the initialised model: a :class:`WarmStartSAC` / :class:`WarmStartTD3` / :class:`WarmStartDDPG`
-        with a warm start, whose saved zip the base class loads
+        with a warm start, whose saved zip the base class loads; an :class:`ExpansionSAC` with ``expansion``
     :raises TypeError: for a ``copy_critic`` that is no bool, or a ``warm_start`` that is no WarmStart, bool or None
     :raises ValueError: for an unknown algorithm, or an ``env`` whose spaces differ from SEMDICE's
     """
@@ -98,12 +103,41 @@ def make_finetune_model(
     matching = finetune_kwargs(algo_class, semdice)
     policy_kwargs = {**matching.pop("policy_kwargs"), **kwargs.pop("policy_kwargs", {})}
     kwargs = {**matching, **kwargs, "policy_kwargs": policy_kwargs}
+    if expansion:
+        return _expansion_model(algo_class, env, semdice, expansion, warm_start, copy_critic, kwargs)
     if not warm_start:
         model = algo_class(env=env, **kwargs)
     else:
         config = WarmStart() if warm_start is True else warm_start
         model = warm_start_class(algo_class)(env=env, pretrained=semdice, warm_start=config, **kwargs)
     return init_from_semdice(model, semdice, copy_critic=copy_critic)
+
+
+def _expansion_model(
+    algo_class: type[SAC] | type[TD3],
+    env: GymEnv | str,
+    semdice: SEMDICE,
+    expansion: bool | dict[str, Any],
+    warm_start: WarmStart | bool | None,
+    copy_critic: bool,
+    kwargs: dict[str, Any],
+) -> ExpansionSAC:
+    """The :class:`ExpansionSAC` of :func:`make_finetune_model`'s ``expansion``, its combinations checked."""
+    settings = {} if expansion is True else expansion
+    if not isinstance(settings, dict):
+        raise TypeError(f"expansion must be True, False, None or a dict of ExpansionSAC's settings, not {expansion!r}.")
+    if not issubclass(algo_class, SAC):
+        raise ValueError(f"Policy expansion is built on SAC, not {algo_class.__name__}: pass algo='sac'.")
+    if isinstance(warm_start, WarmStart) or copy_critic:
+        raise ValueError("Policy expansion replaces the warm start and copies no critic: drop warm_start/copy_critic.")
+    known = {"learner", "policy_warmup", "inverse_temperature", "normalize_q"}
+    unknown = sorted(set(settings) - known)
+    if unknown:
+        raise ValueError(f"Unknown expansion settings {unknown}: ExpansionSAC takes {', '.join(sorted(known))}.")
+    policy_settings = {key: settings[key] for key in ("inverse_temperature", "normalize_q") if key in settings}
+    model_settings = {key: settings[key] for key in ("learner", "policy_warmup") if key in settings}
+    kwargs = {**kwargs, "policy_kwargs": {**kwargs["policy_kwargs"], **policy_settings}}
+    return ExpansionSAC(env=env, pretrained=semdice, **model_settings, **kwargs)
 
 
 def init_from_semdice(
@@ -214,8 +248,8 @@ def _space_problems(
 
 def _check_compatible(model: SAC | TD3, semdice: SEMDICE, copy_critic: bool) -> None:
     """Raise one ValueError listing every difference that would make the copy fail or be inexact."""
-    # A warm-start class takes its algorithm's arguments: name the algorithm.
-    name = next(cls.__name__ for cls in type(model).__mro__ if not issubclass(cls, _WarmStartMixin))
+    # A warm-start class takes its algorithm's arguments: name SB3's algorithm.
+    name = next(cls.__name__ for cls in type(model).__mro__ if cls.__module__.startswith("stable_baselines3."))
     problems = _space_problems(semdice, model.observation_space, model.action_space, f"the {name} model")
     if isinstance(model, TD3) and semdice.use_sde:
         problems.append(

@@ -5,13 +5,10 @@ The warm start of a SAC/TD3 model fine-tuned from SEMDICE: :class:`WarmStart` sa
 
 from __future__ import annotations
 
-import io
 import os
-import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,7 +19,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.sac.policies import Actor
 
-from sb3_semdice.common.files import atomic_path
+from sb3_semdice.common.files import AtomicSave
 from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
 from sb3_semdice.semdice import SEMDICE
@@ -108,7 +105,7 @@ class WarmStart:
         return min(1.0, (actor_update + 1) / self.actor_lr_ramp_steps)
 
 
-class _WarmStartMixin:
+class _WarmStartMixin(AtomicSave):
     """
     The warm start's changes to SB3's off-policy loop, shared by :class:`WarmStartSAC` and :class:`WarmStartTD3`.
 
@@ -154,27 +151,6 @@ class _WarmStartMixin:
                 f"WarmStart {' and '.join(needs_pretrained)} need the pre-trained model: "
                 "pass pretrained=<SEMDICE model or zip>, or WarmStart(anchor=None, match_exploration=False)."
             )
-
-    def save(
-        self,
-        path: str | os.PathLike | io.BufferedIOBase,
-        exclude: Iterable[str] | None = None,
-        include: Iterable[str] | None = None,
-    ) -> None:
-        """
-        SB3's ``save``, written to a temporary file beside ``path`` that replaces it only once whole
-        (:func:`~sb3_semdice.common.files.atomic_path`): a failed save leaves the previous model as it was.
-        The zip gets the name SB3 gives it (``.zip`` added to a path without a suffix).
-
-        :param path: the zip to write, or a file object (written as SB3 writes it)
-        :param exclude: SB3's ``exclude``
-        :param include: SB3's ``include``
-        """
-        if isinstance(path, io.BufferedIOBase):
-            super().save(path, exclude, include)  # type: ignore[misc]
-            return
-        with atomic_path(_sb3_zip_path(path), suffix=".zip") as temporary:
-            super().save(temporary, exclude, include)  # type: ignore[misc]
 
     def _excluded_save_params(self) -> list[str]:
         # The warm start is a one-off at the start of fine-tuning: the zip stays the base algorithm's.
@@ -267,17 +243,6 @@ class _WarmStartMixin:
 
     def _distance_to_pretrained(self, observations: th.Tensor | dict[str, th.Tensor], kind: str) -> th.Tensor:
         raise NotImplementedError
-
-
-def _sb3_zip_path(path: str | os.PathLike) -> Path:
-    """:return: the file SB3's ``save`` writes for ``path``: ``.zip`` added without a suffix, ``_2`` for a folder"""
-    target = Path(path)
-    if target.suffix == "":
-        target = Path(f"{target}.zip")
-    if target.is_dir():
-        warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2", stacklevel=3)
-        target = Path(f"{target}_2")
-    return target
 
 
 def _frozen_actor_copy(semdice: SEMDICE, device: th.device) -> Actor:

@@ -15,9 +15,8 @@ import pathlib
 import pickle
 import zipfile
 import zlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
-from functools import partial
 from typing import Any, TypeVar
 
 import torch as th
@@ -25,7 +24,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import json_to_data, load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, TensorDict
 
-from sb3_semdice.common.files import atomic_path
+from sb3_semdice.common.files import AtomicSave, save_atomically
 from sb3_semdice.semdice import faults
 
 SelfSEMDICEFiles = TypeVar("SelfSEMDICEFiles", bound="SEMDICEFiles")
@@ -134,24 +133,6 @@ def check_loaded_replay_buffer(model: OffPolicyAlgorithm, path: str | pathlib.Pa
     faults.check_buffer_finite(buffer, path)
 
 
-def write_atomically(write: Callable[[Any], None], path: str | os.PathLike | io.IOBase, suffix: str) -> None:
-    """
-    ``write(path)`` through a temporary file beside the file that SB3 would write, which replaces that file only once
-    it is whole; a file object is written to as it is.
-
-    :param write: SB3's writer (``save``, ``save_replay_buffer``).
-    :param suffix: The suffix SB3's writer adds to a path that has none (``"zip"``, ``"pkl"``).
-    """
-    if isinstance(path, io.IOBase):
-        write(path)
-        return
-    target = pathlib.Path(path)
-    if target.suffix == "":
-        target = pathlib.Path(f"{target}.{suffix}")
-    with atomic_path(target, suffix=f".{suffix}") as temporary:
-        write(temporary)
-
-
 def finite_parameters(
     load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | TensorDict, device: Any
 ) -> dict[str, Any]:
@@ -207,7 +188,7 @@ def _attribute(model: Any, name: str) -> Any:
     return model
 
 
-class SEMDICEFiles(OffPolicyAlgorithm):
+class SEMDICEFiles(AtomicSave, OffPolicyAlgorithm):
     """
     SB3's off-policy algorithm with SEMDICE's reading and writing of model zips and replay buffers: a write that
     fails midway leaves the file that was there as it was, and what cannot be read, or does not fit the model, gets
@@ -233,7 +214,7 @@ class SEMDICEFiles(OffPolicyAlgorithm):
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """SB3's ``save_replay_buffer``; a write that fails midway leaves the file that was there as it was."""
-        write_atomically(super().save_replay_buffer, path, suffix="pkl")
+        save_atomically(super().save_replay_buffer, path, suffix="pkl")
 
     @classmethod
     def load(
@@ -258,15 +239,6 @@ class SEMDICEFiles(OffPolicyAlgorithm):
             custom_objects = with_saved_head_count(source, custom_objects)
         with unreadable_tensors_named(name):
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-
-    def save(
-        self,
-        path: str | pathlib.Path | io.BufferedIOBase,
-        exclude: Iterable[str] | None = None,
-        include: Iterable[str] | None = None,
-    ) -> None:
-        """SB3's ``save`` (a path without a suffix gets ``.zip``); a failed write leaves the file as it was."""
-        write_atomically(partial(super().save, exclude=exclude, include=include), path, suffix="zip")
 
     def set_parameters(
         self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: th.device | str = "auto"
