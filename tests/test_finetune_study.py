@@ -325,6 +325,15 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
     assert len(load_json(folder / "runs.json")) == 4
 
 
+def test_the_expansion_arms_fine_tune_through_policy_expansion(tmp_path, pretrained_dir):
+    config = _config(tmp_path, pretrained_dir, arms=list(study.EXPANSION_ARMS), ablation_arms=[])
+    results = _study(config, tmp_path)
+    assert sorted(run["arm"] for run in results["runs"]) == sorted(study.EXPANSION_ARMS)
+    for run in results["runs"]:
+        assert run["timesteps"] == [0, 150, 300] and run["final_return"] >= 0 and run["warm_start"] is None
+    assert study.arm_label("expansion") == "policy expansion"
+
+
 @pytest.mark.parametrize(
     ("change", "message"),
     [

@@ -43,7 +43,12 @@ HANDOFF_ARMS: dict[str, dict[str, Any] | None] = {
     "warm-anchor": {"anchor": None},
     "warm+lr-ramp": {"actor_lr_ramp_steps": 2000},
 }
-ARMS = (SCRATCH, *HANDOFF_ARMS)
+# The policy-expansion arms: their ExpansionSAC settings (make_finetune_model's expansion=...).
+EXPANSION_ARMS: dict[str, dict[str, Any]] = {
+    "expansion": {},
+    "expansion+prior-learner": {"learner": "prior"},
+}
+ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS)
 WARM = "warm"
 ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
 # Episodes per evaluation: quadruped's returns follow the start states with 3, so it gets more.
@@ -163,6 +168,8 @@ def arm_label(arm: str) -> str:
         return "plain hand-off"
     if arm == WARM:
         return "warm start"
+    if arm in EXPANSION_ARMS:
+        return "policy expansion" + (" (the learner starts as the prior)" if EXPANSION_ARMS[arm] else "")
     element = arm[len(WARM) + 1 :].replace("-", " ")
     return f"warm start without {element}" if arm.startswith(f"{WARM}-") else f"warm start with {element}"
 

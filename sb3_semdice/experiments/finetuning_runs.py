@@ -33,6 +33,7 @@ from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
 from sb3_semdice.experiments.finetuning import (
+    EXPANSION_ARMS,
     RUN_SETTINGS,
     SCRATCH,
     FinetuneStudyConfig,
@@ -190,6 +191,9 @@ def finetune(
     model: OffPolicyAlgorithm
     if arm == SCRATCH:
         model = SAC("MlpPolicy", env, policy_kwargs=network_kwargs(config), **kwargs)
+    elif arm in EXPANSION_ARMS:
+        path = pretrained_path(folder, domain, seed)
+        model = make_finetune_model("sac", env, path, expansion=EXPANSION_ARMS[arm], **kwargs)
     else:
         path = pretrained_path(folder, domain, seed)
         model = make_finetune_model("sac", env, path, warm_start=arm_warm_start(arm, config.warm_start), **kwargs)

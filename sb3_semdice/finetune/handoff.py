@@ -83,8 +83,8 @@ def make_finetune_model(
     :param warm_start: ``True`` for :class:`WarmStart`'s defaults, a :class:`WarmStart`, or ``False`` / ``None``
         for the plain hand-off: the algorithm's own class,
         which starts with SB3's uniform warm-up and settings
-    :param expansion: policy expansion instead of the warm start (SAC only, :class:`ExpansionSAC`): ``True`` for
-        its defaults, or a dict of its settings (``learner``, ``policy_warmup``, ``inverse_temperature``,
+    :param expansion: policy expansion instead of the warm start (SAC only, :class:`ExpansionSAC`): ``True`` (or
+        ``{}``) for its defaults, or a dict of its settings (``learner``, ``policy_warmup``, ``inverse_temperature``,
         ``normalize_q``); the pre-trained actor is then the frozen prior, not the learner's start
     :param kwargs: further arguments of the algorithm (``learning_rate``, ``seed``, ``device``, ...);
         entries of ``policy_kwargs`` override the architecture read from SEMDICE, and the hand-off
@@ -103,7 +103,7 @@ def make_finetune_model(
     matching = finetune_kwargs(algo_class, semdice)
     policy_kwargs = {**matching.pop("policy_kwargs"), **kwargs.pop("policy_kwargs", {})}
     kwargs = {**matching, **kwargs, "policy_kwargs": policy_kwargs}
-    if expansion:
+    if expansion is not None and expansion is not False:
         return _expansion_model(algo_class, env, semdice, expansion, warm_start, copy_critic, kwargs)
     if not warm_start:
         model = algo_class(env=env, **kwargs)
