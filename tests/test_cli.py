@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import optuna
 import pytest
 import sqlalchemy
@@ -44,6 +45,11 @@ def _finetune_error(semdice_zip: Path, *flags: str) -> str:
     return str(raised.value)
 
 
+# Pendulum without its time limit: its episodes never end.
+UNBOUNDED_PENDULUM = "tests/UnboundedPendulum-v0"
+if UNBOUNDED_PENDULUM not in gym.registry:
+    gym.register(UNBOUNDED_PENDULUM, entry_point="gymnasium.envs.classic_control.pendulum:PendulumEnv")
+
 FINETUNE_MISTAKES = {
     "setting without a colon": (
         ["-params", "learning_rate=1e-4"],
@@ -60,6 +66,10 @@ FINETUNE_MISTAKES = {
     "negative noise": (["--action-noise", "-0.1"], "error: --action-noise must be a finite std >= 0, got -0.1."),
     "unknown env": (["--env", "NoSuchEnv-v0"], "error: --env NoSuchEnv-v0: Environment `NoSuchEnv` doesn't exist."),
     "unknown module": (["--env", "no_such_module:Pendulum-v1"], "error: --env no_such_module:Pendulum-v1: No module"),
+    "env without a time limit": (
+        ["--env", UNBOUNDED_PENDULUM],
+        f"error: --env {UNBOUNDED_PENDULUM} has no time limit, so an evaluation episode might never end",
+    ),
     "steps that are no number": (
         ["-params", "n_timesteps:'abc'"],
         "error: n_timesteps must be a whole number of env steps > 0, got 'abc' in -params/--hyperparams.",

@@ -185,15 +185,21 @@ def check_args(args: argparse.Namespace) -> None:
 def check_env_id(env_id: str) -> None:
     """
     :param env_id: ``--env``, as ``gymnasium.make`` reads it: an optional module to import and ``:``, then the id
-    :raises ValueError: naming the flag, when gymnasium has no such environment
+    :raises ValueError: naming the flag, when gymnasium has no such environment, or when it has no time limit (the
+        evaluations would wait for an episode that may never end)
     """
     module, _, gym_id = env_id.rpartition(":")
     try:
         if module:
             importlib.import_module(module)
-        gym.spec(gym_id)
+        spec = gym.spec(gym_id)
     except (ModuleNotFoundError, gym.error.Error) as error:
         raise ValueError(f"--env {env_id}: {error}") from None
+    if spec.max_episode_steps is None:
+        raise ValueError(
+            f"--env {env_id} has no time limit, so an evaluation episode might never end: register it with "
+            "max_episode_steps=..."
+        )
 
 
 def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
