@@ -14,7 +14,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
-from sb3_semdice.finetune import WarmStart, algorithm_kwargs, main, read_hyperparams
+from sb3_semdice.finetune import ExpansionSAC, WarmStart, algorithm_kwargs, main, read_hyperparams
 from sb3_semdice.finetune.hyperparams import hyperparams_folder, shipped_conf_file
 from tests.helpers import ROOT, SMALL_ARCH, pretrained_semdice
 
@@ -51,6 +51,17 @@ def test_cli_td3_explores_with_action_noise(semdice_zip, tmp_path, capsys):
     model = TD3.load(tmp_path / "final_model.zip")
     assert model.num_timesteps == 200 and model.actor.net_arch == SMALL_ARCH
     np.testing.assert_allclose(model.action_noise._sigma, [0.3])
+
+
+def test_cli_fine_tunes_by_policy_expansion_on_request(semdice_zip, tmp_path, capsys):
+    argv = ["--pretrained", str(semdice_zip), "--env", "Pendulum-v1", "-n", "200", "--eval-freq", "200"]
+    main([*argv, "--eval-episodes", "1", "-f", str(tmp_path), "--expansion"])
+
+    assert "hand-off: policy expansion" in capsys.readouterr().out
+    model = ExpansionSAC.load(tmp_path / "final_model.zip")
+    assert model.num_timesteps == 200 and model.actor.net_arch == SMALL_ARCH
+    with pytest.raises(SystemExit, match="--expansion replaces the warm start: drop the warm start's flags"):
+        main([*argv, "-f", str(tmp_path), "--expansion", "--anchor", "kl"])
 
 
 def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_path, capsys):

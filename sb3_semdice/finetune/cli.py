@@ -153,6 +153,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--action-noise", type=float, help="std of the Gaussian exploration noise (default: the file's; TD3/DDPG: 0.1)"
     )
     parser.add_argument("--device", default="auto", help="torch device")
+    parser.add_argument(
+        "--expansion",
+        action="store_true",
+        help="policy expansion instead of the warm start (SAC): the critic chooses between the frozen pre-trained "
+        "actor and a fresh one in every state (sb3_semdice.finetune.expansion)",
+    )
     add_warm_start_arguments(parser)
     return parser.parse_args(argv)
 
@@ -205,6 +211,10 @@ def check_env_id(env_id: str) -> None:
 def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     """:return: the model (settings printed), the evaluation env and the number of fine-tuning steps"""
     warm_start = warm_start_from_args(args)
+    if args.expansion:
+        if warm_start != WarmStart() and warm_start is not None:
+            raise ValueError("--expansion replaces the warm start: drop the warm start's flags.")
+        warm_start = None
     pretrained = load_semdice(args.pretrained)
     hyperparams, source = read_hyperparams(args.algo, args.env, args.conf_file)
     hyperparams.update(args.hyperparams)
@@ -222,7 +232,7 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     check_algorithm_settings(ALGOS[args.algo], kwargs, args.hyperparams, source)
     model = make_finetune_model(
         args.algo, env, pretrained, copy_critic=args.copy_critic, warm_start=warm_start,
-        seed=args.seed, device=args.device, **kwargs,
+        expansion=args.expansion, seed=args.seed, device=args.device, **kwargs,
     )  # fmt: skip
     ignored = [key for key in ARCHITECTURE_KEYS if key in hyperparams]
     print(
@@ -234,7 +244,10 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     architecture = {key: model.policy_kwargs[key] for key in ("net_arch", "activation_fn")}
     note = f"; the file's {', '.join(ignored)} ignored" if ignored else ""
     print(f"  architecture (the pre-trained model's{note}): {_describe_kwargs(architecture)}")
-    print(f"  warm start: {warm_start if warm_start is not None else 'off (plain hand-off)'}")
+    if args.expansion:
+        print("  hand-off: policy expansion (the critic chooses between the pre-trained actor and a fresh one)")
+    else:
+        print(f"  warm start: {warm_start if warm_start is not None else 'off (plain hand-off)'}")
     return model, eval_env, n_timesteps
 
 
