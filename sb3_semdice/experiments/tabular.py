@@ -326,7 +326,7 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
     optimum = float(np.mean(results["optimum"]))
     candidates = [
         ("SEMDICE vs. baselines", MAIN_METHODS),
-        ("Value-based baselines (reviewer request)", ("semdice", *VALUE_BASED_METHODS)),
+        ("Value-based baselines: greedy and softmax", ("semdice", *VALUE_BASED_METHODS)),
     ]
     panels = [(title, [m for m in methods if m in results["curves"]]) for title, methods in candidates]
     panels = [(title, methods) for title, methods in panels if methods]
