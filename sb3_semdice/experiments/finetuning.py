@@ -10,12 +10,16 @@ hyperparameters, seed and budget:
 * ``scratch``: SAC from scratch;
 * ``plain``: the plain hand-off (``make_finetune_model(..., warm_start=False)``: SEMDICE's actor, SB3's warm-up);
 * ``warm``: the warm start with ``WarmStart``'s defaults;
+* ``trial``: the warm start after a trial in which the task's rewards decide between the pre-trained actor and SAC's
+  own fresh one (``WarmStart``'s ``trial_starts``);
 * the ablations ``warm-<element>``: the warm start with one element switched off, and ``warm+lr-ramp`` with the
   (by default off) actor learning-rate ramp switched on.
 
 The main block runs ``arms`` on ``tasks`` x ``seeds``; the ablation block runs ``ablation_arms`` beside ``warm``, their
 reference, on ``ablation_tasks`` x ``ablation_seeds``: one grid of runs. The deterministic policy is evaluated before
-the first step and every ``eval_every`` steps, over ``eval_episodes`` episodes (per domain: quadruped needs more).
+the first step and every ``eval_every`` steps, over ``eval_episodes`` episodes (per domain: quadruped needs more), each
+evaluation of a task and seed from the same start states, so that every arm and every point of a curve is measured on
+the same ones.
 
 The runs themselves and their cache are in :mod:`sb3_semdice.experiments.finetuning_runs`.
 """
@@ -42,6 +46,8 @@ HANDOFF_ARMS: dict[str, dict[str, Any] | None] = {
     "warm-match-exploration": {"match_exploration": False},
     "warm-anchor": {"anchor": None},
     "warm+lr-ramp": {"actor_lr_ramp_steps": 2000},
+    # The warm start after a trial in which the task's rewards decide between the pre-trained and a fresh actor.
+    "trial": {"trial_starts": 8, "trial_steps": 125},
 }
 # The policy-expansion arms: their ExpansionSAC settings (make_finetune_model's expansion=...).
 EXPANSION_ARMS: dict[str, dict[str, Any]] = {
@@ -51,8 +57,14 @@ EXPANSION_ARMS: dict[str, dict[str, Any]] = {
 ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS)
 WARM = "warm"
 ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
-# Episodes per evaluation: quadruped's returns follow the start states with 3, so it gets more.
-EVAL_EPISODES = {"walker": 5, "quadruped": 10}
+# The arm that make_finetune_model's defaults build.
+DEFAULT_ARM = WARM
+# Episodes per evaluation, each evaluation from the same start states: sized on a tuning seed by
+# scripts/size_eval_episodes.py. Quadruped's returns depend most on the start state (a quarter are upright, and an
+# actor that keeps still collects almost every reward from those), so it gets the most.
+EVAL_EPISODES = {"walker": 10, "quadruped": 20, "jaco": 20}
+# How runs are evaluated, part of every run's settings: each evaluation of a (task, seed) from the same start states.
+EVALUATION_PROTOCOL = "deterministic policy, fixed start states per task and seed"
 # The settings a run's result depends on; the others only choose which runs to do, or where to write.
 RUN_SETTINGS = (
     "pretrain_steps",
@@ -60,8 +72,10 @@ RUN_SETTINGS = (
     "net_width",
     "batch_size",
     "learning_starts",
+    "train_freq",
     "eval_every",
     "eval_episodes",
+    "evaluation",
 )
 
 
@@ -86,8 +100,11 @@ class FinetuneStudyConfig:
     :param net_width: width of the two hidden layers of every network
     :param batch_size: the batch size of every method
     :param learning_starts: warm-up steps before a run's updates
+    :param train_freq: env steps per update while fine-tuning (URLB's fine-tuning updates every 2); pre-training
+        updates every step
     :param eval_every: env steps between evaluations (and one at 0); divides ``finetune_steps``
     :param eval_episodes: episodes per evaluation, per domain
+    :param evaluation: how runs are evaluated (``EVALUATION_PROTOCOL``; a field so that it is part of the cache key)
     :param device: torch device
     :param cache_dir: where the models and finished runs are cached
     :param workers: runs at a time, on a local Ray (1: serially, no Ray)
@@ -96,10 +113,10 @@ class FinetuneStudyConfig:
         ``eval_episodes``, or workers that cannot run
     """
 
-    domains: list[str] = field(default_factory=lambda: ["walker", "quadruped"])
+    domains: list[str] = field(default_factory=lambda: list(DOMAINS))
     tasks: list[str] | None = None
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    arms: list[str] = field(default_factory=lambda: [SCRATCH, "plain", WARM])
+    arms: list[str] = field(default_factory=lambda: list(dict.fromkeys([SCRATCH, "plain", WARM, DEFAULT_ARM])))
     ablation_arms: list[str] = field(default_factory=lambda: list(ABLATION_ARMS))
     ablation_tasks: list[tuple[str, str]] = field(default_factory=lambda: [("walker", "stand"), ("walker", "walk")])
     ablation_seeds: list[int] = field(default_factory=lambda: [100])
@@ -110,8 +127,10 @@ class FinetuneStudyConfig:
     net_width: int = 256
     batch_size: int = 256
     learning_starts: int = 1000
-    eval_every: int = 1000
+    train_freq: int = 1
+    eval_every: int = 2000
     eval_episodes: dict[str, int] = field(default_factory=lambda: dict(EVAL_EPISODES))
+    evaluation: str = EVALUATION_PROTOCOL
     device: str = "auto"
     cache_dir: Path = Path("logs/finetune_study")
     workers: int = 1
@@ -122,6 +141,8 @@ class FinetuneStudyConfig:
             raise ValueError(
                 "--eval-every must divide --finetune-steps, so that the last evaluation is the final return"
             )
+        if self.train_freq < 1:
+            raise ValueError(f"--train-freq must be >= 1 (env steps per update), got {self.train_freq}.")
         check_backend(self.workers, self.ray_address)
         ablation_domains = {domain for domain, _ in self.ablation_tasks} if self.ablation_arms else set()
         missing = sorted((set(self.domains) | ablation_domains) - set(self.eval_episodes))
@@ -141,6 +162,7 @@ def add_budget_arguments(parser: argparse.ArgumentParser) -> None:
     add("--net-width", type=int, default=defaults.net_width, help="width of the two hidden layers of every network")
     add("--batch-size", type=int, default=defaults.batch_size)
     add("--learning-starts", type=int, default=defaults.learning_starts, help="warm-up steps before a run's updates")
+    add("--train-freq", type=int, default=defaults.train_freq, help="env steps per fine-tuning update")
     add("--eval-every", type=int, default=defaults.eval_every, help="env steps between evaluations (and one at 0)")
     episodes = " ".join(f"{domain}={count}" for domain, count in EVAL_EPISODES.items())
     add(
@@ -156,7 +178,8 @@ def budget_from_flags(args: argparse.Namespace) -> dict[str, Any]:
     :return: the :class:`FinetuneStudyConfig` fields they give
     :raises ValueError: for a bad ``--eval-episodes`` entry
     """
-    fields = ("pretrain_steps", "finetune_steps", "net_width", "batch_size", "learning_starts", "eval_every", "device")
+    fields: tuple[str, ...] = ("pretrain_steps", "finetune_steps", "net_width", "batch_size", "learning_starts")
+    fields += ("train_freq", "eval_every", "device")
     return {**{name: getattr(args, name) for name in fields}, "eval_episodes": parse_eval_episodes(args.eval_episodes)}
 
 
@@ -168,6 +191,8 @@ def arm_label(arm: str) -> str:
         return "plain hand-off"
     if arm == WARM:
         return "warm start"
+    if arm == "trial":
+        return "warm start after a trial (pre-trained or fresh actor)"
     if arm in EXPANSION_ARMS:
         return "policy expansion" + (" (the learner starts as the prior)" if EXPANSION_ARMS[arm] else "")
     element = arm[len(WARM) + 1 :].replace("-", " ")

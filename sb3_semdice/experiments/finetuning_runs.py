@@ -17,13 +17,11 @@ import json
 import shutil
 import time
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
-import numpy as np
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
 from tqdm import tqdm
@@ -31,6 +29,7 @@ from tqdm import tqdm
 from sb3_semdice import SEMDICE
 from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
+from sb3_semdice.experiments.callbacks import FixedStartsEvaluation, evaluate_from_fixed_starts
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
 from sb3_semdice.experiments.finetuning import (
     EXPANSION_ARMS,
@@ -179,7 +178,7 @@ def finetune(
     Train SAC on one task in one arm, with an evaluation curve.
 
     :param arm: one of ``ARMS``
-    :param folder: the cache folder, holding the pre-trained models; each run's ``evaluations.npz`` goes there too
+    :param folder: the cache folder, holding the pre-trained models
     :return: the run's evaluation curve (``timesteps``, mean ``returns``), ``final_return``, ``seconds``, and
         the ``warm_start`` it ran with
     """
@@ -187,7 +186,7 @@ def finetune(
     env_id = urlb_env_id(domain, task)
     env = make_vec_env(env_id, seed=seed)
     eval_env = make_vec_env(env_id, seed=seed + EVAL_SEED_OFFSET)
-    kwargs = common_kwargs(config, config.finetune_steps, seed)
+    kwargs = {**common_kwargs(config, config.finetune_steps, seed), "train_freq": config.train_freq}
     model: OffPolicyAlgorithm
     if arm == SCRATCH:
         model = SAC("MlpPolicy", env, policy_kwargs=network_kwargs(config), **kwargs)
@@ -199,20 +198,13 @@ def finetune(
         model = make_finetune_model("sac", env, path, warm_start=arm_warm_start(arm, config.warm_start), **kwargs)
 
     episodes = config.eval_episodes[domain]
-    # Without return_episode_rewards, the mean return over the episodes.
-    initial_return = cast(float, evaluate_policy(model, eval_env, n_eval_episodes=episodes)[0])
-    evaluations = EvalCallback(
-        eval_env,
-        n_eval_episodes=episodes,
-        eval_freq=config.eval_every,
-        # EvalCallback keeps its results only when it also writes them.
-        log_path=str(folder / "evaluations" / f"{domain}_{task}_{arm}_seed{seed}"),
-        verbose=0,
-    )
+    eval_seed = seed + EVAL_SEED_OFFSET
+    initial_return = evaluate_from_fixed_starts(model, eval_env, episodes, eval_seed)
+    evaluations = FixedStartsEvaluation(eval_env, episodes, config.eval_every, eval_seed)
     model.learn(config.finetune_steps, callback=[evaluations, ProgressCallback(progress)])
     env.close()
     eval_env.close()
-    returns = [float(initial_return), *(float(np.mean(results)) for results in evaluations.evaluations_results)]
+    returns = [initial_return, *evaluations.returns]
     seconds = time.perf_counter() - start
     progress.write(f"{domain} {task}, {arm_label(arm)}, seed {seed}: final return {returns[-1]:.1f} ({seconds:.0f} s)")
     return {
@@ -221,10 +213,13 @@ def finetune(
         "arm": arm,
         "seed": seed,
         "warm_start": recorded_warm_start(arm, config.warm_start),
-        "timesteps": [0, *evaluations.evaluations_timesteps],
+        "timesteps": [0, *evaluations.timesteps],
         "returns": returns,
         "final_return": returns[-1],
         "seconds": seconds,
+        # What a warm start's trial decided (None without one).
+        "kept_pretrained": getattr(model, "kept_pretrained", None),
+        "trial_returns": getattr(model, "trial_returns", None),
     }
 
 

@@ -22,6 +22,7 @@ from stable_baselines3.sac.policies import Actor
 from sb3_semdice.common.files import AtomicSave
 from sb3_semdice.common.validation import is_int, is_real
 from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
+from sb3_semdice.finetune.trial import TrialMixin
 from sb3_semdice.semdice import SEMDICE
 
 ANCHORS = ("mean", "kl")
@@ -58,6 +59,13 @@ class WarmStart:
         fine-tuning study's 6 000 actor updates, as the pre-trained walker forgot once the weight reached 0
     :param actor_lr_ramp_steps: the actor's learning rate rises linearly from 1 / this to its full value
         over this many actor updates after the critic warm-up (0: no ramp)
+    :param trial_starts: before any update, the pre-trained actor and the model's own fresh actor each act
+        deterministically from this many start states of the downstream task, the same ones for both, and the task's
+        rewards decide: the pre-trained actor is kept (and warm-started) if its mean return is at least the fresh
+        one's, else the model drops it and goes on as the algorithm from scratch (its own initial actor, settings
+        and updates). The trial's steps count toward ``learn``'s total, its transitions are the first replay data,
+        and the updates wait for its end (0: no trial; the warm start keeps the pre-trained actor)
+    :param trial_steps: the steps of each try, fewer where the episode ends first
     """
 
     policy_warmup: bool = True
@@ -68,21 +76,25 @@ class WarmStart:
     anchor_weight: float = 5.0
     anchor_steps: int = 20_000
     actor_lr_ramp_steps: int = 0
+    trial_starts: int = 0
+    trial_steps: int = 125
 
     def __post_init__(self) -> None:
         for name in ("policy_warmup", "match_exploration"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"WarmStart {name} must be True or False, not {getattr(self, name)!r}.")
-        for name in ("critic_warmup_steps", "anchor_steps", "actor_lr_ramp_steps"):
+        for name in ("critic_warmup_steps", "anchor_steps", "actor_lr_ramp_steps", "trial_starts"):
             value = getattr(self, name)
             if not is_int(value) or value < 0:
-                raise ValueError(f"WarmStart {name} must be an int >= 0 (a number of updates), not {value!r}.")
+                raise ValueError(f"WarmStart {name} must be an int >= 0, not {value!r}.")
         if self.anchor not in (*ANCHORS, None):
             raise ValueError(f"WarmStart anchor must be one of {', '.join(ANCHORS)} or None, not {self.anchor!r}.")
         if not is_real(self.anchor_weight) or not 0 <= self.anchor_weight < float("inf"):
             raise ValueError(f"WarmStart anchor_weight must be a finite number >= 0, not {self.anchor_weight!r}.")
         if self.anchor is not None and self.anchor_weight > 0 and self.anchor_steps == 0:
             raise ValueError("WarmStart anchor_steps must be > 0 with an anchor: the weight decays to 0 over them.")
+        if not is_int(self.trial_steps) or self.trial_steps < 1:
+            raise ValueError(f"WarmStart trial_steps must be an int >= 1, not {self.trial_steps!r}.")
         if not isinstance(self.initial_ent_coef, (int, float)) or not 0 < self.initial_ent_coef < float("inf"):
             raise ValueError(f"WarmStart initial_ent_coef must be a finite number > 0, not {self.initial_ent_coef!r}.")
 
@@ -105,7 +117,7 @@ class WarmStart:
         return min(1.0, (actor_update + 1) / self.actor_lr_ramp_steps)
 
 
-class _WarmStartMixin(AtomicSave):
+class _WarmStartMixin(TrialMixin, AtomicSave):
     """
     The warm start's changes to SB3's off-policy loop, shared by :class:`WarmStartSAC` and :class:`WarmStartTD3`.
 
@@ -123,6 +135,8 @@ class _WarmStartMixin(AtomicSave):
     _current_progress_remaining: float
     _n_updates: int
     _vec_normalize_env: VecNormalize | None
+    _last_obs: np.ndarray | dict[str, np.ndarray] | None
+    _last_original_obs: np.ndarray | dict[str, np.ndarray] | None
 
     def __init__(
         self,
@@ -137,24 +151,35 @@ class _WarmStartMixin(AtomicSave):
         self._actor_frozen = False
         self._actor_updates = 0
         self._exploration_pending = warm_start is not None and warm_start.match_exploration
+        self._fresh_actor: Any = None
+        #: The trial's mean return of each actor (``"pretrained"``, ``"fresh"``), once it has ended.
+        self.trial_returns: dict[str, float] | None = None
+        #: Whether the trial kept the pre-trained actor (``None`` before its end, or without a trial).
+        self.kept_pretrained: bool | None = None
         super().__init__(*args, **kwargs)  # type: ignore[call-arg]
         self.pretrained_actor = (
             None if pretrained is None else _frozen_actor_copy(load_semdice(pretrained), self.device)
         )
         if warm_start is not None:
             self._check_warm_start(warm_start)
+            if warm_start.trial_starts > 0:
+                self._prepare_trial()
 
     def _check_warm_start(self, warm_start: WarmStart) -> None:
-        needs_pretrained = [name for name in ("anchor", "match_exploration") if getattr(warm_start, name)]
+        needs_pretrained = [
+            name for name in ("anchor", "match_exploration", "trial_starts") if getattr(warm_start, name)
+        ]
         if self.pretrained_actor is None and needs_pretrained:
             raise ValueError(
                 f"WarmStart {' and '.join(needs_pretrained)} need the pre-trained model: "
-                "pass pretrained=<SEMDICE model or zip>, or WarmStart(anchor=None, match_exploration=False)."
+                "pass pretrained=<SEMDICE model or zip>, or WarmStart(anchor=None, match_exploration=False, "
+                "trial_starts=0)."
             )
 
     def _excluded_save_params(self) -> list[str]:
         # The warm start is a one-off at the start of fine-tuning: the zip stays the base algorithm's.
         extra = ["warm_start", "pretrained_actor", "_actor_frozen", "_actor_updates", "_exploration_pending"]
+        extra += ["_fresh_actor", "trial_returns", "kept_pretrained"]
         return super()._excluded_save_params() + extra  # type: ignore[misc]
 
     def _setup_model(self) -> None:
@@ -169,6 +194,15 @@ class _WarmStartMixin(AtomicSave):
             # SB3 acts uniformly at random before learning_starts; the updates still wait for it.
             learning_starts = 0
         return super()._sample_action(learning_starts, action_noise, n_envs)  # type: ignore[misc]
+
+    def _drop_pretrained(self) -> None:
+        """Become the algorithm from scratch: its own initial actor, and none of the warm start's changes."""
+        self.actor.load_state_dict(self._fresh_actor.state_dict())
+        for parameter in self.actor.parameters():
+            self.actor.optimizer.state.pop(parameter, None)
+        self.warm_start = None
+        self._exploration_pending = False
+        self.pretrained_actor = None
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         if self.warm_start is None:
@@ -292,6 +326,9 @@ class WarmStartSAC(_WarmStartMixin, SAC):
                 self.ent_coef_optimizer = optimizer
                 del self.ent_coef_tensor
 
+    def _fresh_actions(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        return self._fresh_actor(observations, deterministic=True)
+
     def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
         with th.no_grad():
             _, log_prob = self.pretrained_actor.action_log_prob(observations)  # type: ignore[union-attr]
@@ -341,6 +378,13 @@ class WarmStartTD3(_WarmStartMixin, TD3):
             raise ValueError(
                 f"WarmStart anchor='kl' needs a stochastic actor, not {type(self).__name__}'s: use anchor='mean'."
             )
+
+    def _fresh_actions(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        return self._fresh_actor(observations)
+
+    def _drop_pretrained(self) -> None:
+        super()._drop_pretrained()
+        self.actor_target.load_state_dict(self.actor.state_dict())
 
     def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
         with th.no_grad():
