@@ -1,22 +1,35 @@
-"""``python -m sb3_semdice.finetune`` and the warm-start flags (which ``semdice-zoo train`` takes too), and how
-sb3-semdice's hyperparameter files are read."""
+"""``python -m sb3_semdice.finetune`` and the hand-off's flags (the warm start's and ``--expansion``, which
+``semdice-zoo train`` takes too), and how sb3-semdice's hyperparameter files are read."""
 
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import torch as th
 import yaml
 from gymnasium import spaces
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
-from sb3_semdice.finetune import ExpansionSAC, WarmStart, algorithm_kwargs, main, read_hyperparams
+from sb3_semdice import SEMDICE
+from sb3_semdice.finetune import ExpansionSAC, WarmStart, algorithm_kwargs, cli, main, read_hyperparams
 from sb3_semdice.finetune.hyperparams import hyperparams_folder, shipped_conf_file
+from sb3_semdice.zoo.cli import main as zoo_main
+from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
 from tests.helpers import ROOT, SMALL_ARCH, pretrained_semdice
+
+# A tiny zoo fine-tuning run on Pendulum-v1, with the pre-trained model's architecture: 30 updates in 80 steps.
+ZOO_FINETUNE = [
+    "train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "80", "-f", "logs", "--eval-freq", "-1", "--seed", "0",
+    "--num-threads", "1",
+    "--hyperparams", "learning_starts:50", "batch_size:32", "policy_kwargs:dict(net_arch=[32,32])",
+]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -24,6 +37,23 @@ def semdice_zip(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("pretrained") / "semdice.zip"
     pretrained_semdice().save(path)
     return path
+
+
+def record(monkeypatch, owner: Any, name: str, keep: Callable[[Any], Any]) -> list:
+    """
+    :return: a list that gets ``keep`` of each result of ``owner.name`` (as it returns it, before training can change
+        the model)
+    """
+    original = getattr(owner, name)
+    kept = []
+
+    def recording(*args, **kwargs):
+        result = original(*args, **kwargs)
+        kept.append(keep(result))
+        return result
+
+    monkeypatch.setattr(owner, name, recording)
+    return kept
 
 
 def test_cli_end_to_end(semdice_zip, tmp_path):
@@ -60,8 +90,20 @@ def test_cli_fine_tunes_by_policy_expansion_on_request(semdice_zip, tmp_path, ca
     assert "hand-off: policy expansion" in capsys.readouterr().out
     model = ExpansionSAC.load(tmp_path / "final_model.zip")
     assert model.num_timesteps == 200 and model.actor.net_arch == SMALL_ARCH
-    with pytest.raises(SystemExit, match="--expansion replaces the warm start: drop the warm start's flags"):
+    with pytest.raises(SystemExit, match="--expansion replaces the warm start: drop --anchor, or --expansion"):
         main([*argv, "-f", str(tmp_path), "--expansion", "--anchor", "kl"])
+    with pytest.raises(SystemExit, match="--no-warm-start and --expansion are two different hand-offs"):
+        main([*argv, "-f", str(tmp_path), "--expansion", "--no-warm-start"])
+
+
+def test_cli_warm_start_flags_reach_the_model(semdice_zip, tmp_path, monkeypatch):
+    warm_starts = record(monkeypatch, cli, "make_finetune_model", lambda model: model.warm_start)
+    argv = ["--pretrained", str(semdice_zip), "--env", "Pendulum-v1", "-n", "40", "--eval-freq", "40"]
+    argv += ["--eval-episodes", "1", "-params", "learning_starts:50", "batch_size:32"]
+    main([*argv, "-f", str(tmp_path / "defaults")])
+    main([*argv, "-f", str(tmp_path / "trial"), "--trial-starts", "2", "--trial-steps", "10", "--anchor", "none"])
+    # Without flags, WarmStart's own defaults, as make_finetune_model's.
+    assert warm_starts == [WarmStart(), WarmStart(trial_starts=2, trial_steps=10, anchor=None)]
 
 
 def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_path, capsys):
@@ -90,7 +132,16 @@ def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_pat
     "flags, message",
     [
         (["--anchor-weight", "-1"], "error: WarmStart anchor_weight must be a finite number >= 0, not -1.0."),
-        (["--no-warm-start", "--anchor", "kl"], "error: --no-warm-start turns the warm start off: drop --anchor"),
+        (["--trial-starts", "-1"], "error: WarmStart trial_starts must be an int >= 0, not -1."),
+        (
+            ["--no-warm-start", "--anchor", "kl", "--no-policy-warmup"],
+            "error: --no-warm-start turns the warm start off: drop --no-policy-warmup, --anchor, or --no-warm-start.",
+        ),
+        (
+            ["--expansion", "--algo", "td3", "--copy-critic"],
+            "error: --expansion is built on SAC, not --algo td3: pass --algo sac. --expansion trains its own critic: "
+            "drop --copy-critic.",
+        ),
         (
             ["-params", "unknown_setting:1"],
             "error: SAC has no argument unknown_setting (from -params/--hyperparams): remove it, or check its spelling",
@@ -107,14 +158,8 @@ def test_cli_user_errors_are_one_line(semdice_zip, flags, message):
 
 
 def test_zoo_train_warm_starts_from_the_pretrained_model(semdice_zip, tmp_path, monkeypatch, capsys):
-    from sb3_semdice.zoo.cli import main as zoo_main
-
     monkeypatch.chdir(tmp_path)
-    zoo_main([
-        "train", "--algo", "sac", "--env", "Pendulum-v1", "-n", "80", "-f", "logs", "--eval-freq", "-1", "--seed", "0",
-        "--pretrained", str(semdice_zip), "--critic-warmup-steps", "20", "--num-threads", "1",
-        "--hyperparams", "learning_starts:50", "batch_size:32", "policy_kwargs:dict(net_arch=[32,32])",
-    ])  # fmt: skip
+    zoo_main([*ZOO_FINETUNE, "--pretrained", str(semdice_zip), "--critic-warmup-steps", "20"])
     assert "Warm start: WarmStart(policy_warmup=True, critic_warmup_steps=20," in capsys.readouterr().out
     run_dir = tmp_path / "logs" / "sac" / "Pendulum-v1_1"
     model = SAC.load(run_dir / "Pendulum-v1.zip", buffer_size=1)
@@ -122,6 +167,41 @@ def test_zoo_train_warm_starts_from_the_pretrained_model(semdice_zip, tmp_path, 
     assert model._n_updates == 30
     args = yaml.load((run_dir / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
     assert args["warm_start"] == {**asdict(WarmStart()), "critic_warmup_steps": 20}
+
+
+def test_zoo_train_warm_start_flags_reach_the_model(semdice_zip, tmp_path, monkeypatch):
+    warm_starts = record(
+        monkeypatch, SEMDICEExperimentManager, "setup_experiment", lambda results: results[0].warm_start
+    )
+    monkeypatch.chdir(tmp_path)
+    zoo_main([*ZOO_FINETUNE, "--pretrained", str(semdice_zip)])
+    zoo_main([*ZOO_FINETUNE, "--pretrained", str(semdice_zip), "--trial-starts", "1", "--trial-steps", "10"])
+    # Without flags, WarmStart's own defaults, as make_finetune_model's.
+    assert warm_starts == [WarmStart(), WarmStart(trial_starts=1, trial_steps=10)]
+    args = yaml.load((tmp_path / "logs/sac/Pendulum-v1_2/Pendulum-v1/args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["warm_start"] == asdict(WarmStart(trial_starts=1, trial_steps=10)) and args["expansion"] is False
+
+
+def test_zoo_train_fine_tunes_by_policy_expansion(semdice_zip, tmp_path, monkeypatch, capsys):
+    models = record(monkeypatch, SEMDICEExperimentManager, "setup_experiment", lambda results: results[0])
+    monkeypatch.chdir(tmp_path)
+    zoo_main([*ZOO_FINETUNE, "--pretrained", str(semdice_zip), "--expansion"])
+
+    assert f"Hand-off from {semdice_zip}: policy expansion (the critic chooses" in capsys.readouterr().out
+    (trained,) = models
+    run_dir = tmp_path / "logs" / "sac" / "Pendulum-v1_1"
+    loaded = ExpansionSAC.load(run_dir / "Pendulum-v1.zip", buffer_size=1)
+    assert loaded.num_timesteps == 80 and loaded._n_updates == 30
+    semdice = SEMDICE.load(semdice_zip, buffer_size=1)
+    for key, value in semdice.actor.state_dict().items():
+        assert th.equal(loaded.policy.prior.state_dict()[key], value), key
+    trained.observation_space.seed(0)
+    observations = np.stack([trained.observation_space.sample() for _ in range(32)])
+    np.testing.assert_array_equal(
+        loaded.predict(observations, deterministic=True)[0], trained.predict(observations, deterministic=True)[0]
+    )
+    args = yaml.load((run_dir / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["expansion"] is True and args["warm_start"] is None
 
 
 def test_the_shipped_files_are_found_where_they_apply():

@@ -57,6 +57,30 @@ def test_zoo_train_without_any_update_warns(untrained_walker):
             "--pretrained missing.zip: No SEMDICE model at 'missing.zip'",
         ),
         (
+            ["train", "--algo", "sac", "--env", ENV, "-n", "10", "--pretrained", "missing.zip", "--trial-steps", "0"],
+            "WarmStart trial_steps must be an int >= 1, not 0.",
+        ),
+        (
+            [
+                "train",
+                "--algo",
+                "sac",
+                "--env",
+                ENV,
+                "--pretrained",
+                "missing.zip",
+                "--expansion",
+                "--trial-starts",
+                "2",
+            ],
+            "--expansion replaces the warm start: drop --trial-starts, or --expansion.",
+        ),
+        (
+            ["train", "--algo", "td3", "--env", ENV, "-n", "10", "--pretrained", "missing.zip", "--expansion"],
+            "--expansion is built on SAC, not --algo td3: pass --algo sac.",
+        ),
+        (["train", "--algo", "sac", "--env", ENV, "-n", "10", "--expansion"], "--expansion needs --pretrained PATH."),
+        (
             ["enjoy", "--algo", "semdice", "--env", ENV, "-f", "no_logs", "--no-render"],
             "no_logs/semdice folder was not found",
         ),

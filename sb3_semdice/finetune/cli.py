@@ -1,7 +1,7 @@
 """
 ``python -m sb3_semdice.finetune``: fine-tune SAC/TD3/DDPG on a downstream task from a pre-trained SEMDICE model,
-with the settings of sb3-semdice's hyperparameter files, and the warm start's flags (which ``semdice-zoo train``
-takes too).
+with the settings of sb3-semdice's hyperparameter files, and the hand-off's flags (the warm start's and
+``--expansion``, which ``semdice-zoo train`` takes too).
 
 Usage::
 
@@ -49,6 +49,15 @@ _PRINTED_SETTINGS = (
 # The evaluation env's seed is --seed plus this; both must be numpy seeds, in [0, 2**32).
 EVAL_SEED_OFFSET = 1000
 HYPERPARAMS_FLAG = "-params/--hyperparams"
+# The hand-offs other than the warm start, by their flag's dest: what each does to the warm start.
+_HAND_OFFS = {"no_warm_start": "turns the warm start off", "expansion": "replaces the warm start"}
+# The warm start's element flags, by their dest: a WarmStart field, or "no_" and a field that the flag switches off.
+_ELEMENT_DESTS = (
+    "no_policy_warmup", "critic_warmup_steps", "no_match_exploration", "initial_ent_coef", "anchor", "anchor_weight",
+    "anchor_steps", "actor_lr_ramp_steps", "trial_starts", "trial_steps",
+)  # fmt: skip
+# How the CLIs name policy expansion when they print the model they built.
+EXPANSION_HAND_OFF = "policy expansion (the critic chooses between the pre-trained actor and a fresh one)"
 
 
 class SettingsAction(argparse.Action):
@@ -66,10 +75,19 @@ class SettingsAction(argparse.Action):
 
 
 def add_warm_start_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the warm start's flags (:class:`WarmStart`'s fields; unset ones keep its defaults) to ``parser``."""
-    group = parser.add_argument_group("warm start (see sb3_semdice.finetune.WarmStart)")
+    """
+    Add the hand-off's flags to ``parser``: the warm start's (:class:`WarmStart`'s fields; unset ones keep its
+    defaults), and the two hand-offs that replace it, ``--no-warm-start`` and ``--expansion``.
+    """
+    group = parser.add_argument_group("hand-off: the warm start (see sb3_semdice.finetune.WarmStart) or another")
     group.add_argument(
         "--no-warm-start", action="store_true", help="the plain hand-off: SB3's uniform warm-up and settings"
+    )
+    group.add_argument(
+        "--expansion",
+        action="store_true",
+        help="policy expansion instead of the warm start (SAC): the critic chooses between the frozen pre-trained "
+        "actor and a fresh one in every state (sb3_semdice.finetune.expansion)",
     )
     group.add_argument("--no-policy-warmup", action="store_true", help="SB3's uniform random warm-up actions")
     group.add_argument("--critic-warmup-steps", type=int, help="first gradient steps that update the critic only")
@@ -81,38 +99,71 @@ def add_warm_start_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--anchor-weight", type=float, help="the anchor's weight at the first actor update")
     group.add_argument("--anchor-steps", type=int, help="actor updates over which the anchor's weight decays to 0")
     group.add_argument("--actor-lr-ramp-steps", type=int, help="actor updates over which its learning rate ramps up")
+    group.add_argument(
+        "--trial-starts",
+        type=int,
+        metavar="N",
+        help="before any update, the pre-trained and a fresh actor each act from N start states, and the task's "
+        "returns decide which one stays",
+    )
+    group.add_argument("--trial-steps", type=int, metavar="N", help="env steps of each try of the trial")
+
+
+def warm_start_flags(args: argparse.Namespace) -> list[str]:
+    """
+    :param args: parsed with :func:`add_warm_start_arguments`' flags
+    :return: the warm start's element flags that ``args`` set (not ``--no-warm-start``, ``--expansion``)
+    """
+    return [_flag(dest) for dest in _given_elements(args)]
 
 
 def warm_start_from_args(args: argparse.Namespace) -> WarmStart | None:
     """
     :param args: parsed with :func:`add_warm_start_arguments`' flags
-    :return: the warm start they ask for, or ``None`` with ``--no-warm-start``
-    :raises ValueError: for element flags beside ``--no-warm-start``, or bad values
+    :return: the warm start they ask for, or ``None`` with ``--no-warm-start`` or ``--expansion``
+    :raises ValueError: for element flags beside ``--no-warm-start`` or ``--expansion``, both of these, or bad values
     """
-    given: dict[str, Any] = {
-        name: getattr(args, name)
-        for name in (
-            "critic_warmup_steps",
-            "initial_ent_coef",
-            "anchor",
-            "anchor_weight",
-            "anchor_steps",
-            "actor_lr_ramp_steps",
-        )
-        if getattr(args, name) is not None
-    }
-    if args.no_policy_warmup:
-        given["policy_warmup"] = False
-    if args.no_match_exploration:
-        given["match_exploration"] = False
-    if given.get("anchor") == "none":
-        given["anchor"] = None
-    if args.no_warm_start:
-        if given:
-            flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
-            raise ValueError(f"--no-warm-start turns the warm start off: drop {flags}, or --no-warm-start.")
+    elements = _given_elements(args)
+    hand_offs = [dest for dest in _HAND_OFFS if getattr(args, dest)]
+    if len(hand_offs) > 1:
+        raise ValueError("--no-warm-start and --expansion are two different hand-offs: pass one of them.")
+    if hand_offs:
+        (hand_off,) = hand_offs
+        if elements:
+            flags = ", ".join(_flag(dest) for dest in elements)
+            raise ValueError(f"{_flag(hand_off)} {_HAND_OFFS[hand_off]}: drop {flags}, or {_flag(hand_off)}.")
         return None
-    return WarmStart(**given)
+    fields: dict[str, Any] = {}
+    for dest in elements:
+        if dest.startswith("no_"):
+            fields[dest.removeprefix("no_")] = False
+        else:
+            value = getattr(args, dest)
+            fields[dest] = None if dest == "anchor" and value == "none" else value
+    return WarmStart(**fields)
+
+
+def expansion_problems(algo: str, copy_critic: bool) -> list[str]:
+    """
+    :param algo: ``--algo``
+    :param copy_critic: ``--copy-critic``
+    :return: what keeps ``--expansion`` from running beside these flags, naming each flag (none: it runs)
+    """
+    problems = []
+    if algo != "sac":
+        problems.append(f"--expansion is built on SAC, not --algo {algo}: pass --algo sac.")
+    if copy_critic:
+        problems.append("--expansion trains its own critic: drop --copy-critic.")
+    return problems
+
+
+def _given_elements(args: argparse.Namespace) -> list[str]:
+    """:return: the dests of the element flags that ``args`` set (a switch's ``False`` and a value's ``None``: unset)"""
+    return [dest for dest in _ELEMENT_DESTS if getattr(args, dest) is not None and getattr(args, dest) is not False]
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -153,12 +204,6 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--action-noise", type=float, help="std of the Gaussian exploration noise (default: the file's; TD3/DDPG: 0.1)"
     )
     parser.add_argument("--device", default="auto", help="torch device")
-    parser.add_argument(
-        "--expansion",
-        action="store_true",
-        help="policy expansion instead of the warm start (SAC): the critic chooses between the frozen pre-trained "
-        "actor and a fresh one in every state (sb3_semdice.finetune.expansion)",
-    )
     add_warm_start_arguments(parser)
     return parser.parse_args(argv)
 
@@ -185,6 +230,9 @@ def check_args(args: argparse.Namespace) -> None:
         )
     if args.action_noise is not None and not 0 <= args.action_noise < math.inf:
         raise ValueError(f"--action-noise must be a finite std >= 0, got {args.action_noise}.")
+    problems = expansion_problems(args.algo, args.copy_critic) if args.expansion else []
+    if problems:
+        raise ValueError(" ".join(problems))
     check_env_id(args.env)
 
 
@@ -211,10 +259,6 @@ def check_env_id(env_id: str) -> None:
 def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     """:return: the model (settings printed), the evaluation env and the number of fine-tuning steps"""
     warm_start = warm_start_from_args(args)
-    if args.expansion:
-        if warm_start != WarmStart() and warm_start is not None:
-            raise ValueError("--expansion replaces the warm start: drop the warm start's flags.")
-        warm_start = None
     pretrained = load_semdice(args.pretrained)
     hyperparams, source = read_hyperparams(args.algo, args.env, args.conf_file)
     hyperparams.update(args.hyperparams)
@@ -245,7 +289,7 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     note = f"; the file's {', '.join(ignored)} ignored" if ignored else ""
     print(f"  architecture (the pre-trained model's{note}): {_describe_kwargs(architecture)}")
     if args.expansion:
-        print("  hand-off: policy expansion (the critic chooses between the pre-trained actor and a fresh one)")
+        print(f"  hand-off: {EXPANSION_HAND_OFF}")
     else:
         print(f"  warm start: {warm_start if warm_start is not None else 'off (plain hand-off)'}")
     return model, eval_env, n_timesteps

@@ -18,7 +18,13 @@ import rl_zoo3.train
 from rl_zoo3.utils import ALGOS
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
-from sb3_semdice.finetune.cli import HYPERPARAMS_FLAG, SettingsAction, add_warm_start_arguments, warm_start_from_args
+from sb3_semdice.finetune.cli import (
+    HYPERPARAMS_FLAG,
+    SettingsAction,
+    add_warm_start_arguments,
+    warm_start_flags,
+    warm_start_from_args,
+)
 from sb3_semdice.finetune.errors import module_file, one_line_mistakes
 from sb3_semdice.finetune.hyperparams import (
     ZOO_KEYS,
@@ -30,7 +36,6 @@ from sb3_semdice.finetune.hyperparams import (
     shipped_conf_file,
     shipped_file,
 )
-from sb3_semdice.finetune.warm_start import WarmStart
 from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.exp_manager import SEMDICEExperimentManager
 from sb3_semdice.zoo.registration import ALGO, register
@@ -47,6 +52,7 @@ Each takes rl_zoo3's own arguments: `{PROG} train --help` lists them.
                 Extra flags: --pretrained PATH (a SEMDICE zip: initialise the SAC/TD3/DDPG actor from it)
                              --copy-critic     (with --pretrained: also the Q networks' hidden layers)
                              --no-warm-start   (with --pretrained: the plain hand-off; see --help for the rest)
+                             --expansion       (with --pretrained: SAC's policy expansion instead of the warm start)
   enjoy         rl_zoo3.enjoy
   record_video  rl_zoo3.record_video (headless: MUJOCO_GL=egl for the URLB ids)
 """
@@ -58,7 +64,9 @@ TRAIN_FLAGS_HELP = """sb3-semdice's flags (then rl_zoo3's):
   --pretrained PATH  zip of a pre-trained SEMDICE model: the SAC/TD3/DDPG model is initialised from it
   --copy-critic      with --pretrained, also copy the hidden layers of SEMDICE's Q networks
   --no-warm-start    with --pretrained, the plain hand-off; the warm start's flags (--critic-warmup-steps,
-                     --anchor, ...) are those of `python -m sb3_semdice.finetune --help`
+                     --anchor, --trial-starts, ...) are those of `python -m sb3_semdice.finetune --help`
+  --expansion        with --pretrained and --algo sac, policy expansion instead of the warm start: the critic
+                     chooses between the frozen pre-trained actor and a fresh one; load the zip with ExpansionSAC.load
 """
 
 
@@ -210,7 +218,7 @@ def _playback() -> Iterator[None]:
 def train(argv: Sequence[str]) -> None:
     """
     ``rl_zoo3.train.train`` with :class:`SEMDICEExperimentManager`, sb3-semdice's hyperparameters by default,
-    and the ``--pretrained`` / ``--copy-critic`` / warm-start flags.
+    and the ``--pretrained`` / ``--copy-critic`` / warm-start / ``--expansion`` flags.
 
     :param argv: the arguments after ``train``
     """
@@ -219,11 +227,14 @@ def train(argv: Sequence[str]) -> None:
     parser.add_argument("--copy-critic", action="store_true")
     add_warm_start_arguments(parser)
     ours, rest = parser.parse_known_args(argv)
-    if ours.copy_critic and ours.pretrained is None:
-        raise ValueError("--copy-critic needs --pretrained PATH.")
+    if ours.pretrained is None:
+        if ours.copy_critic:
+            raise ValueError("--copy-critic needs --pretrained PATH.")
+        if ours.expansion:
+            raise ValueError("--expansion needs --pretrained PATH.")
+        if ours.no_warm_start or warm_start_flags(ours):
+            raise ValueError("the warm-start flags need --pretrained PATH.")
     warm_start = warm_start_from_args(ours)
-    if ours.pretrained is None and (ours.no_warm_start or warm_start != WarmStart()):
-        raise ValueError("the warm-start flags need --pretrained PATH.")
     if "-h" in rest or "--help" in rest:
         print(TRAIN_FLAGS_HELP)
     else:
@@ -232,8 +243,9 @@ def train(argv: Sequence[str]) -> None:
     # Training never renders; dm-control reads MUJOCO_GL when the first URLB environment is made.
     os.environ.setdefault("MUJOCO_GL", "disable")
     manager = functools.partial(
-        SEMDICEExperimentManager, pretrained=ours.pretrained, copy_critic=ours.copy_critic, warm_start=warm_start
-    )
+        SEMDICEExperimentManager, pretrained=ours.pretrained, copy_critic=ours.copy_critic, warm_start=warm_start,
+        expansion=ours.expansion,
+    )  # fmt: skip
     with _patched(rl_zoo3.train, "ExperimentManager", manager), _script_argv("train", rest):
         rl_zoo3.train.train()
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import inspect
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
 from typing import Any
@@ -16,7 +16,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_semdice.common.validation import is_int
 from sb3_semdice.evaluation import EntropyEvalCallback
-from sb3_semdice.finetune.handoff import init_from_semdice
+from sb3_semdice.finetune.cli import EXPANSION_HAND_OFF, expansion_problems
+from sb3_semdice.finetune.handoff import init_from_semdice, make_finetune_model
 from sb3_semdice.finetune.pretrained import ALGOS as FINETUNE_ALGOS
 from sb3_semdice.finetune.pretrained import check_pretrained
 from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
@@ -73,12 +74,16 @@ class SEMDICEExperimentManager(ExperimentManager):
     * ``pretrained``: the SAC/TD3/DDPG model rl_zoo3 creates is initialised from a SEMDICE zip with
       :func:`~sb3_semdice.finetune.init_from_semdice` before training, and by default warm-started: it is
       then the algorithm's :func:`~sb3_semdice.finetune.warm_start_class`, whose zip the algorithm loads.
+      With ``expansion``, SAC fine-tunes by policy expansion instead: the model is the
+      :class:`~sb3_semdice.finetune.ExpansionSAC` of :func:`~sb3_semdice.finetune.make_finetune_model`, whose zip
+      ``ExpansionSAC.load`` loads.
 
     :param args: rl_zoo3's positional arguments (see ``rl_zoo3.exp_manager.ExperimentManager``)
     :param pretrained: path of a SEMDICE zip to initialise the model from, or ``None``
     :param copy_critic: also initialise the Q networks' hidden layers from SEMDICE's
-    :param warm_start: with ``pretrained``: ``True`` for :class:`~sb3_semdice.finetune.WarmStart`'s defaults,
-        a ``WarmStart``, or ``False`` / ``None`` for the plain hand-off
+    :param warm_start: with ``pretrained``: ``True`` for :class:`~sb3_semdice.finetune.WarmStart`'s defaults
+        (none with ``expansion``), a ``WarmStart``, or ``False`` / ``None`` for the plain hand-off
+    :param expansion: with ``pretrained`` and SAC: policy expansion, with its defaults, instead of the warm start
     :param kwargs: rl_zoo3's keyword arguments
     """
 
@@ -88,21 +93,28 @@ class SEMDICEExperimentManager(ExperimentManager):
         pretrained: str | None = None,
         copy_critic: bool = False,
         warm_start: WarmStart | bool | None = True,
+        expansion: bool = False,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        if expansion and pretrained is None:
+            raise ValueError("Policy expansion needs the pre-trained model: pass pretrained=<SEMDICE zip>.")
         self.pretrained = pretrained
         self.copy_critic = copy_critic
+        self.expansion = expansion
         if pretrained is None or not warm_start:
             self.warm_start = None
+        elif warm_start is True:
+            self.warm_start = None if expansion else WarmStart()
         else:
-            self.warm_start = WarmStart() if warm_start is True else warm_start
+            self.warm_start = warm_start
         if pretrained is not None:
             self._check_pretrained(pretrained)
         # Recorded in args.yml next to rl_zoo3's own arguments.
         self.args.pretrained = pretrained
         self.args.copy_critic = copy_critic
         self.args.warm_start = None if self.warm_start is None else asdict(self.warm_start)
+        self.args.expansion = expansion
 
     def _check_pretrained(self, pretrained: str) -> None:
         problems = []
@@ -120,38 +132,61 @@ class SEMDICEExperimentManager(ExperimentManager):
             problems.append(f"--pretrained {pretrained}: {error}")
         if self.warm_start is not None and not isinstance(self.warm_start, WarmStart):
             problems.append(f"warm_start must be a WarmStart, True or False, not {self.warm_start!r}.")
+        if self.expansion:
+            problems += expansion_problems(self.algo, self.copy_critic)
+            if self.warm_start is not None:
+                problems.append("Policy expansion replaces the warm start: pass warm_start=True or False with it.")
         if problems:
             raise ValueError("\n".join(problems))
 
     @contextmanager
-    def _warm_start_algorithm(self) -> Iterator[None]:
-        """Have rl_zoo3 build the algorithm's warm-start class, given the pre-trained model and the warm start."""
+    def _finetune_algorithm(self, pretrained: str) -> Iterator[None]:
+        """
+        Have rl_zoo3 build the fine-tuned model: policy expansion's :class:`~sb3_semdice.finetune.ExpansionSAC`, or
+        the algorithm's warm-start class, given the pre-trained model and the warm start.
+
+        :param pretrained: the SEMDICE zip
+        """
         algos = rl_zoo3.exp_manager.ALGOS
         original = algos[self.algo]
-        # rl_zoo3's table holds classes; it only calls them. _check_pretrained made this algorithm SAC, TD3 or DDPG.
-        algos[self.algo] = functools.partial(  # type: ignore[assignment]
-            warm_start_class(original),  # type: ignore[arg-type]
-            pretrained=self.pretrained,
-            warm_start=self.warm_start,
-        )
+        # rl_zoo3's table holds classes; it only calls them. _check_pretrained made this algorithm SAC, TD3 or DDPG
+        # (SAC with expansion).
+        build: Callable[..., BaseAlgorithm]
+        if self.expansion:
+            # As python -m sb3_semdice.finetune --expansion builds it; rl_zoo3's settings override the architecture
+            # that it reads from SEMDICE, and the prior's copy refuses one that differs.
+            build = functools.partial(
+                make_finetune_model, self.algo, pretrained=pretrained, warm_start=None, expansion=True
+            )
+        else:
+            build = functools.partial(
+                warm_start_class(original),  # type: ignore[arg-type]
+                pretrained=pretrained,
+                warm_start=self.warm_start,
+            )
+        algos[self.algo] = build  # type: ignore[assignment]
         try:
             yield
         finally:
             algos[self.algo] = original
 
     def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
-        if self.warm_start is None:
+        if self.pretrained is None or (self.warm_start is None and not self.expansion):
             results = super().setup_experiment()
         else:
-            with self._warm_start_algorithm():
+            with self._finetune_algorithm(self.pretrained):
                 results = super().setup_experiment()
         if self.algo == ALGO and self.optimize_hyperparameters:
             self._check_buffer_holds_the_batches()
         if results is not None and self.pretrained is not None:
             model, _ = results
-            init_from_semdice(model, self.pretrained, copy_critic=self.copy_critic)  # type: ignore[arg-type]
-            print(f"Initialised the {self.algo.upper()} actor from {self.pretrained}")
-            print(f"Warm start: {self.warm_start if self.warm_start is not None else 'off (plain hand-off)'}")
+            if self.expansion:
+                # make_finetune_model made the pre-trained actor the model's prior.
+                print(f"Hand-off from {self.pretrained}: {EXPANSION_HAND_OFF}")
+            else:
+                init_from_semdice(model, self.pretrained, copy_critic=self.copy_critic)  # type: ignore[arg-type]
+                print(f"Initialised the {self.algo.upper()} actor from {self.pretrained}")
+                print(f"Warm start: {self.warm_start if self.warm_start is not None else 'off (plain hand-off)'}")
         return results
 
     def _check_buffer_holds_the_batches(self) -> None:
