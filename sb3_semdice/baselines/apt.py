@@ -1,16 +1,12 @@
 """
-Baselines for reward-free pre-training, run in the same harness as SEMDICE (docs/guide/evaluation.rst).
-
-* :class:`APT`: SB3 ``SAC`` on APT's particle-based intrinsic reward (Liu & Abbeel, 2021, as in URLB),
-  r(s) = log(c + mean distance from s to its k nearest neighbours among the sampled batch),
-  computed at sample time by :class:`APTReplayBuffer`. It maximises the entropy of the replay
-  buffer's states, the objective SEMDICE's paper argues is biased.
-* :class:`RandomPolicy`: uniformly random actions behind SB3's ``predict`` signature.
+APT-style particle-based state-entropy pre-training (Liu & Abbeel, 2021, as in URLB): SB3 ``SAC`` on the reward
+r(s) = log(c + mean distance from s to its k nearest neighbours among the sampled batch), computed at sample time
+by :class:`APTReplayBuffer`. It maximises the entropy of the replay buffer's states, the objective SEMDICE's paper
+argues is biased.
 """
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import numpy as np
@@ -193,33 +189,3 @@ class APT(SAC):
         if rewards is not None:
             self.logger.record("train/intrinsic_reward", float(rewards.mean()))
             self.logger.record("train/knn_distance_rms", float(self.replay_buffer.distance_rms.rms))
-
-
-class RandomPolicy:
-    """
-    The uniform random policy, with SB3's ``predict`` signature so that evaluation code can treat it
-    like a trained model.
-
-    :param action_space: The space to sample from (copied, so seeding leaves the original alone).
-    :param seed: Seed of the sampler.
-    """
-
-    def __init__(self, action_space: spaces.Space, seed: int | None = None):
-        self.action_space = copy.deepcopy(action_space)
-        self.action_space.seed(seed)
-
-    def predict(
-        self,
-        observation: Any,
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, None]:
-        """
-        :param observation: One (unvectorised) observation; ignored.
-        :param state: Ignored (no recurrent state).
-        :param episode_start: Ignored.
-        :param deterministic: Ignored: the policy is uniform either way.
-        :return: A uniformly random action, and ``None`` for the recurrent state.
-        """
-        return self.action_space.sample(), None
