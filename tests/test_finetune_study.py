@@ -1,101 +1,183 @@
-"""The fine-tuning study: IQM and stratified bootstrap, arms and flags, goal checks, one tiny run."""
+"""
+The fine-tuning study: rliable's aggregates and URLB's expert-normalised scores, arms and flags, goal checks, one tiny
+run.
+"""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from rliable import library as rly
+from rliable import metrics
 
 from sb3_semdice import SEMDICE
-from sb3_semdice.common.aggregate import interquartile_mean, iqm_with_interval, stratified_resamples
+from sb3_semdice.envs import TASKS
 from sb3_semdice.experiments import finetuning as study
+from sb3_semdice.experiments import finetuning_results
 from sb3_semdice.experiments import finetuning_runs as runs
+from sb3_semdice.experiments.expert_scores import EXPERT_RETURNS, expert_normalized, expert_return
 from sb3_semdice.experiments.finetuning import FinetuneStudyConfig
-from sb3_semdice.experiments.finetuning_report import describe_checks, report_study
-from sb3_semdice.experiments.finetuning_results import check_goals, normalised_area, run_finetune_study
+from sb3_semdice.experiments.finetuning_report import describe_checks, plot_profiles, profile_path, report_study
+from sb3_semdice.experiments.finetuning_results import (
+    Bootstrap,
+    arm_aggregate,
+    check_goals,
+    improvement_probability,
+    normalised_area,
+    run_finetune_study,
+    summarise_block,
+)
 from sb3_semdice.experiments.grid import load_json
 from sb3_semdice.finetune import WarmStart
 
 ROOT = Path(__file__).resolve().parents[1]
+# Few resamples: the tests compare with rliable run on the same seed, not with a precise interval.
+FEW = Bootstrap(resamples=200, seed=3)
 
 
-# The aggregates, against hand computations.
+# URLB's expert returns.
 
 
-def test_iqm_of_eight_scores_is_the_mean_of_the_middle_four():
-    # Sorted: 1 2 | 3 4 5 6 | 7 100: the outlier and the two lowest go.
-    assert interquartile_mean([7.0, 100.0, 3.0, 1.0, 6.0, 2.0, 5.0, 4.0]) == pytest.approx(4.5)
-    # A (tasks, seeds) array is pooled: the same eight scores.
-    assert interquartile_mean([[7.0, 100.0, 3.0, 1.0], [6.0, 2.0, 5.0, 4.0]]) == pytest.approx(4.5)
+def test_every_task_has_an_expert_return_and_a_return_is_divided_by_it():
+    assert {domain: list(tasks) for domain, tasks in EXPERT_RETURNS.items()} == TASKS
+    # The authors' numbers: walker stand 984, quadruped run 888, jaco reach top right 223.
+    assert expert_normalized("walker", "stand", 492.0) == pytest.approx(0.5)
+    assert expert_normalized("quadruped", "run", 888.0) == pytest.approx(1.0)
+    np.testing.assert_allclose(expert_normalized("jaco", "reach_top_right", np.array([22.3, 446.0])), [0.1, 2.0])
+    assert expert_return("walker", "flip") == 799.0
 
 
-def test_iqm_cuts_a_whole_number_of_scores_from_each_end_as_scipy_does():
-    # n = 6: int(6 / 4) = 1 from each end; sorted 0 1 | 2 3 10 | ... -> mean of 1 2 3 10.
-    assert interquartile_mean([10.0, 0.0, 3.0, 1.0, 2.0, 50.0]) == pytest.approx(4.0)
-    # n = 3: nothing is cut, the plain mean.
-    assert interquartile_mean([0.0, 1.0, 11.0]) == pytest.approx(4.0)
-    stats = pytest.importorskip("scipy.stats")
-    scores = np.random.default_rng(0).normal(size=(7, 5))
-    np.testing.assert_allclose(interquartile_mean(scores, axis=0), stats.trim_mean(scores, 0.25, axis=0))
-    assert interquartile_mean(scores) == pytest.approx(stats.trim_mean(scores, 0.25, axis=None))
+@pytest.mark.parametrize(("domain", "task"), [("walker", "jump"), ("cheetah", "run")])
+def test_a_task_without_an_expert_return_is_refused(domain, task):
+    with pytest.raises(ValueError, match=f"URLB has no expert return for {domain}/{task}; the tasks with one: walker/"):
+        expert_normalized(domain, task, 1.0)
 
 
-def test_iqm_refuses_no_scores():
-    with pytest.raises(ValueError, match="at least one score"):
-        interquartile_mean([])
+# The aggregates are rliable's own.
 
 
-def test_bootstrap_of_identical_seeds_has_a_zero_width_interval():
-    # Pooled 5 5 5 7 7 7: cut one from each end, mean of 5 5 7 7; every resample is the same.
-    iqm, low, high = iqm_with_interval([[5.0, 5.0, 5.0], [7.0, 7.0, 7.0]])
-    assert iqm == low == high == pytest.approx(6.0)
+def _rliable(scores, statistic, bootstrap=FEW):
+    """rliable called directly, seeded as the study seeds it."""
+    np.random.seed(bootstrap.seed)
+    points, intervals = rly.get_interval_estimates(
+        {"arm": scores}, statistic, reps=bootstrap.resamples, confidence_interval_size=bootstrap.confidence
+    )
+    return points["arm"], intervals["arm"]
 
 
-def test_bootstrap_interval_holds_the_iqm_is_reproducible_and_follows_its_seed():
-    scores = [[100.0, 300.0, 200.0], [10.0, 30.0, 20.0], [1.0, 50.0, 900.0]]
-    iqm, low, high = iqm_with_interval(scores)
-    assert iqm == pytest.approx(interquartile_mean(scores))
-    assert low < iqm < high
-    assert iqm_with_interval(scores) == (iqm, low, high)
-    assert iqm_with_interval(scores, seed=1)[1:] != (low, high)
-    narrower = iqm_with_interval(scores, confidence=0.5)
-    assert low < narrower[1] <= narrower[2] < high
+def test_the_study_bootstraps_as_it_always_has():
+    assert asdict(finetuning_results.BOOTSTRAP) == {"resamples": 2000, "confidence": 0.95, "seed": 0}
 
 
-def test_stratified_resamples_never_mix_tasks_and_do_resample():
-    tasks = [np.array([0.0, 1.0, 2.0]), np.array([100.0, 101.0]), np.array([200.0, 201.0, 202.0, 203.0])]
-    resamples = stratified_resamples(tasks, 500, np.random.default_rng(0))
-    assert resamples.shape == (500, 9)
-    blocks = np.split(resamples, [3, 5], axis=1)
-    for block, scores in zip(blocks, tasks, strict=True):
-        assert np.isin(block, scores).all()
-    # With replacement: some resample repeats a seed of the first task.
-    assert any(len(set(row)) < 3 for row in blocks[0])
+def test_aggregates_equal_rliables_on_a_small_score_matrix():
+    # (seeds, tasks, evaluations): 3 seeds, walker stand and walk, quadruped stand; 2 evaluations.
+    curves = np.random.default_rng(0).uniform(0.0, 600.0, size=(3, 3, 2))
+    scores = curves[..., -1] / 1000.0
+    aggregate = arm_aggregate(curves, scores, ["walker", "walker", "quadruped"], [0, 100], FEW)
+
+    def iqm_and_gap(values):
+        return np.array([metrics.aggregate_iqm(values), metrics.aggregate_optimality_gap(values, 1.0)])
+
+    (iqm, gap), intervals = _rliable(scores, iqm_and_gap)
+    normalized = aggregate["expert_normalized"]
+    assert normalized["iqm"] == {"value": pytest.approx(iqm), "ci": pytest.approx(intervals[:, 0].tolist())}
+    assert normalized["optimality_gap"] == {"value": pytest.approx(gap), "ci": pytest.approx(intervals[:, 1].tolist())}
+    # The IQM pools tasks x seeds (9 scores: 2 cut from each end), the gap is 1 - the mean of min(score, 1).
+    assert iqm == pytest.approx(np.sort(scores.ravel())[2:7].mean())
+    assert gap == pytest.approx(1.0 - scores.mean())
+    assert intervals[0, 0] < iqm < intervals[1, 0]
+
+    (walker,), walker_interval = _rliable(scores[:, :2], lambda values: np.array([metrics.aggregate_iqm(values)]))
+    assert normalized["domains"]["walker"]["iqm"] == {
+        "value": pytest.approx(walker),
+        "ci": walker_interval[:, 0].tolist(),
+    }
+    (final,), final_interval = _rliable(curves[..., -1], lambda values: np.array([metrics.aggregate_iqm(values)]))
+    assert aggregate["final"]["iqm"] == {
+        "value": pytest.approx(final),
+        "ci": pytest.approx(final_interval[:, 0].tolist()),
+    }
+    per_evaluation, (low, high) = _rliable(
+        curves, lambda values: np.array([metrics.aggregate_iqm(values[..., index]) for index in range(2)])
+    )
+    assert aggregate["curve"] == {
+        "timesteps": [0, 100],
+        "iqm": pytest.approx(per_evaluation.tolist()),
+        "low": pytest.approx(low.tolist()),
+        "high": pytest.approx(high.tolist()),
+    }
 
 
-def test_bootstrap_of_curves_gives_each_evaluation_its_iqm_and_interval():
-    # Two tasks, two seeds, three evaluations; the last evaluation's seeds agree.
-    curves = [np.array([[0.0, 10.0, 5.0], [0.0, 30.0, 5.0]]), np.array([[1.0, 1.0, 5.0], [1.0, 3.0, 5.0]])]
-    iqm, low, high = iqm_with_interval(curves)
-    # Pooled per evaluation: 0 0 1 1 -> 0.5; 1 3 10 30 -> 6.5; 5 5 5 5 -> 5.
-    np.testing.assert_allclose(iqm, [0.5, 6.5, 5.0])
-    assert low[2] == high[2] == 5.0 and low[1] < high[1]
+def test_the_probability_of_improvement_is_rliables_and_its_interval_follows_the_seed():
+    better = np.array([[0.5, 0.3], [0.6, 0.2], [0.7, 0.4]])
+    worse = np.array([[0.1, 0.3], [0.2, 0.1]])  # two seeds: the arms' seeds may differ
+    improvement = improvement_probability(better, worse, FEW)
+    # Task 1: every pair of seeds is better (1.0); task 2: 4.5 of the 6 pairs (0.3 vs 0.3, a tie, counts a half).
+    assert improvement["value"] == pytest.approx(metrics.probability_of_improvement(better, worse))
+    assert improvement["value"] == pytest.approx((1.0 + 4.5 / 6) / 2)
+    np.random.seed(FEW.seed)
+    _, intervals = rly.get_interval_estimates(
+        {"pair": [better, worse]},
+        lambda x, y: np.array([metrics.probability_of_improvement(x, y)]),
+        reps=FEW.resamples,
+    )
+    assert improvement["ci"] == pytest.approx(intervals["pair"][:, 0].tolist())
+    assert improvement_probability(better, worse, FEW) == improvement
+    assert improvement_probability(better, better, FEW)["value"] == 0.5
 
 
-def test_bootstrap_refuses_bad_settings():
-    with pytest.raises(ValueError, match="n_resamples must be an int >= 1"):
-        iqm_with_interval([[1.0]], n_resamples=0)
-    with pytest.raises(ValueError, match="confidence must lie strictly between 0 and 1"):
-        iqm_with_interval([[1.0]], confidence=95)
-    with pytest.raises(ValueError, match="at least one seed"):
-        iqm_with_interval([[1.0], []])
-    with pytest.raises(ValueError, match="same shape after the seed axis"):
-        iqm_with_interval([np.zeros((2, 3)), np.zeros((2, 4))])
+def _cache(arms, tasks, seeds, evaluations=3):
+    """Synthetic finished runs: each arm's returns rise with its index, each seed's differ."""
+    rng = np.random.default_rng(1)
+    return {
+        study.run_key(domain, task, arm, seed): {
+            "returns": (100.0 * (index + 1) + rng.uniform(0, 50, size=evaluations)).tolist(),
+            "timesteps": list(range(0, 100 * evaluations, 100)),
+        }
+        for index, arm in enumerate(arms)
+        for domain, task in tasks
+        for seed in seeds
+    }
+
+
+def test_a_block_summary_reports_raw_and_expert_normalised_scores_and_keeps_the_global_generator():
+    tasks, arms, seeds = [("walker", "stand"), ("quadruped", "jump")], ["scratch", "warm"], [0, 1, 2]
+    cache = _cache(arms, tasks, seeds)
+    np.random.seed(123)
+    state = np.random.get_state()[1].copy()
+    summary = summarise_block(cache, {"arms": arms, "tasks": tasks, "seeds": seeds}, FEW)
+    # rliable draws from numpy's global generator; the summary puts it back as it was.
+    np.testing.assert_array_equal(np.random.get_state()[1], state)
+
+    stand = summary["per_task"][0]["warm"]
+    finals = [cache[study.run_key("walker", "stand", "warm", seed)]["returns"][-1] for seed in seeds]
+    assert stand["mean"] == pytest.approx(np.mean(finals))
+    assert stand["expert_normalized"] == {
+        "mean": pytest.approx(np.mean(finals) / 984.0),
+        "std": pytest.approx(np.std(finals) / 984.0),
+    }
+    assert set(summary["aggregate"]["warm"]["expert_normalized"]["domains"]) == {"walker", "quadruped"}
+    # warm's returns all lie above scratch's.
+    assert summary["improvement"] == {"arm": "warm", "over": "scratch", "value": 1.0, "ci": [1.0, 1.0]}
+    profile = summary["profile"]
+    assert profile["thresholds"][0] == 0.0 and len(profile["thresholds"]) == 101
+    assert profile["arms"]["warm"]["fraction"][0] == 1.0 and profile["arms"]["warm"]["fraction"][-1] == 0.0
+    assert summarise_block(cache, {"arms": ["warm"], "tasks": tasks, "seeds": seeds}, FEW)["improvement"] is None
+
+
+def test_the_performance_profile_figure_is_written_beside_the_studys(tmp_path):
+    tasks, arms, seeds = [("walker", "stand"), ("walker", "walk")], ["scratch", "plain", "warm"], [0, 1]
+    summary = summarise_block(_cache(arms, tasks, seeds), {"arms": arms, "tasks": tasks, "seeds": seeds}, FEW)
+    figure = tmp_path / "study.png"
+    assert profile_path(figure) == tmp_path / "study_profile.png"
+    plot_profiles({"blocks": {"main": summary}, "config": {"bootstrap": asdict(FEW)}}, profile_path(figure))
+    assert profile_path(figure).stat().st_size > 10_000
 
 
 # The arms and the flags.
@@ -154,8 +236,13 @@ def test_warm_start_flag_rejects_what_is_not_a_valid_warm_start(text, message):
 
 
 def test_eval_episodes_flag_overrides_the_per_domain_defaults():
-    assert study.parse_eval_episodes([]) == {"walker": 5, "quadruped": 10}
-    assert study.parse_eval_episodes(["quadruped=12", "jaco=2"]) == {"walker": 5, "quadruped": 12, "jaco": 2}
+    assert study.parse_eval_episodes([]) == study.EVAL_EPISODES
+    assert study.parse_eval_episodes(["quadruped=12", "jaco=2"]) == {**study.EVAL_EPISODES, "quadruped": 12, "jaco": 2}
+
+
+def test_a_study_refuses_a_domain_without_episodes_per_evaluation():
+    with pytest.raises(ValueError, match=r"--eval-episodes has no entry for jaco, quadruped: add e\.g\. jaco=10"):
+        FinetuneStudyConfig(eval_episodes={"walker": 5})
 
 
 @pytest.mark.parametrize(
@@ -177,7 +264,6 @@ def test_eval_episodes_flag_refuses_bad_entries(items, message):
     ("argv", "message"),
     [
         (["--eval-episodes", "walker=x"], "an int >= 1"),
-        (["--domains", "jaco", "--ablation-arms"], "--eval-episodes has no entry for jaco: add e.g. jaco=10"),
         (["--finetune-steps", "1000", "--eval-every", "300"], "--eval-every must divide --finetune-steps"),
         (["--ablation-tasks", "walker/jump"], "'walker/jump' is not a domain/task id"),
     ],
@@ -205,47 +291,134 @@ def test_blocks_share_runs_and_the_ablation_block_keeps_warm_as_its_reference():
 # The goal checks, on a hand-made main block.
 
 
-def _row(task, warm_curve, scratch_final):
-    domain, name = task.split("/")
-    warm = {"mean": warm_curve[-1], "initial": {"mean": warm_curve[0]}, "curve": warm_curve}
-    return {"domain": domain, "task": name, "warm": warm, "scratch": {"mean": scratch_final}}
-
-
 def test_normalised_area_averages_the_returns_after_step_0_over_each_runs_step_0_return():
     stand = np.array([[200.0, 180.0, 220.0], [100.0, 100.0, 100.0]])  # 0.9, 1.1; 1, 1
     walk = np.array([[50.0, 25.0, 50.0]])  # 0.5, 1
     assert normalised_area([stand, walk]) == pytest.approx((0.9 + 1.1 + 1 + 1 + 0.5 + 1) / 6)
 
 
-def test_goal_checks_count_the_tasks_run_and_compare_the_intervals():
-    main = {
-        "arms": ["scratch", "warm"],
-        "per_task": [
-            _row("walker/stand", [100.0, 95.0, 120.0], 110.0),  # no dip (0.95), pays
-            _row("walker/walk", [100.0, 80.0, 150.0], 160.0),  # dips to 0.8, behind scratch
-            _row("quadruped/run", [50.0, 40.0, 45.0], 10.0),  # ends below its step 0
-        ],
-        "aggregate": {
-            "warm": {"final": {"iqm": 100.0, "ci": [90.0, 110.0]}, "curve": {"timesteps": [0, 1000, 2000]}},
-            "scratch": {"final": {"iqm": 80.0, "ci": [70.0, 89.0]}},
+def _row(task, **arms):
+    """A per-task row: per arm its final mean, std over seeds and step-0 mean."""
+    domain, name = task.split("/")
+    return {
+        "domain": domain,
+        "task": name,
+        **{
+            arm: {"mean": final, "std": std, "initial": {"mean": initial}}
+            for arm, (final, std, initial) in arms.items()
         },
     }
-    checks = check_goals(main)
-    dip = checks["no_forgetting_dip"]
-    assert (dip["passed"], dip["of"], dip["met"]) == (1, 2, False)
-    assert dip["tasks"]["walker/walk"] == {"worst_ratio": pytest.approx(0.8), "at_step": 1000, "passed": False}
-    pays = checks["it_pays"]
-    assert (pays["passed"], pays["of"], pays["required"], pays["met"]) == (1, 3, 3, False)
-    assert checks["iqm_above_scratch"]["met"]
-    text = describe_checks(checks)
-    assert "1 of 2 tasks [missed]; worst ratio walker/stand 0.95 at step 1000, walker/walk 0.80 at step 1000" in text
-    assert "1 of 3 tasks (goal: 6 of 8, here 3 of 3) [missed]; not on walker/walk, quadruped/run" in text
-    assert "warm 100.0 [90.0, 110.0] vs scratch 80.0 [70.0, 89.0] [met]" in text
 
-    main["aggregate"]["scratch"]["final"]["ci"][1] = 95.0  # the intervals overlap
-    assert not check_goals(main)["iqm_above_scratch"]["met"]
+
+def _estimate(value, low, high):
+    return {"value": value, "ci": [low, high]}
+
+
+def _main(default="expansion"):
+    """
+    Every goal met: the default arm never falls below scratch's mean - std, reaches max(step 0, scratch) on 3 of 4
+    tasks (3 needed), has 3 x scratch's IQM with the intervals apart, and on walker overlaps the warm start.
+    """
+    return {
+        "default_arm": default,
+        "arms": ["scratch", "warm", default],
+        "per_task": [
+            _row("walker/stand", scratch=(100.0, 10.0, 90.0), warm=(0, 0, 0), expansion=(120.0, 5.0, 110.0)),
+            _row("walker/walk", scratch=(50.0, 20.0, 20.0), warm=(0, 0, 0), expansion=(60.0, 5.0, 55.0)),
+            _row("quadruped/stand", scratch=(200.0, 50.0, 200.0), warm=(0, 0, 0), expansion=(160.0, 9.0, 100.0)),
+            _row("quadruped/walk", scratch=(80.0, 10.0, 80.0), warm=(0, 0, 0), expansion=(85.0, 9.0, 80.0)),
+        ],
+        "aggregate": {
+            "scratch": {"expert_normalized": {"iqm": _estimate(0.10, 0.08, 0.12), "domains": {}}},
+            "warm": {
+                "expert_normalized": {
+                    "iqm": _estimate(0.2, 0.1, 0.3),
+                    "domains": {"walker": {"iqm": _estimate(0.45, 0.35, 0.55)}},
+                }
+            },
+            default: {
+                "expert_normalized": {
+                    "iqm": _estimate(0.30, 0.25, 0.35),
+                    "domains": {"walker": {"iqm": _estimate(0.4, 0.3, 0.5)}},
+                }
+            },
+        },
+    }
+
+
+def test_goal_checks_met_on_a_block_that_meets_them():
+    checks = check_goals(_main())
+    assert checks["default_arm"] == "expansion"
+    assert (checks["never_hurts"]["passed"], checks["never_hurts"]["of"], checks["never_hurts"]["met"]) == (4, 4, True)
+    pays = checks["pays"]
+    assert (pays["passed"], pays["of"], pays["required"], pays["met"]) == (3, 4, 3, True)
+    assert not pays["tasks"]["quadruped/stand"]["passed"]  # 160 < scratch's 200
+    worth = checks["worth_it"]
+    assert worth["iqm"]["ratio"] == pytest.approx(3.0) and worth["iqm"]["met"] and worth["domain"]["met"]
+    assert worth["met"]
+    text = describe_checks(checks)
+    assert "Goals (the default arm, expansion, on the main block; only the tasks run count):" in text
+    assert "- never hurts (expansion's final >= scratch's final - its std over seeds): 4 of 4 tasks [met]" in text
+    assert (
+        "- pays (final >= max(step 0, scratch's final)): 3 of 4 tasks (goal: 3/4 of the tasks, here 3 of 4) [met]; "
+        "not on quadruped/stand"
+    ) in text
+    assert (
+        "expansion 0.300 [0.250, 0.350] vs scratch 0.100 [0.080, 0.120], 3.0x [met]; on walker no worse than warm "
+        "(intervals overlap or better): expansion 0.400 [0.300, 0.500] vs warm 0.450 [0.350, 0.550] [met] -> [met]"
+    ) in text
+
+
+def test_goal_checks_missed_on_a_block_that_misses_them():
+    main = _main()
+    main["per_task"][2]["expansion"]["mean"] = 140.0  # quadruped stand: below 200 - 50
+    main["per_task"][3]["expansion"]["mean"] = 75.0  # quadruped walk: below its step 0 and scratch, not below 80 - 10
+    checks = check_goals(main)
+    assert checks["never_hurts"]["tasks"]["quadruped/stand"] == {
+        "final": 140.0,
+        "scratch_final": 200.0,
+        "scratch_std": 50.0,
+        "passed": False,
+    }
+    assert not checks["never_hurts"]["met"] and not checks["pays"]["met"]
+    text = describe_checks(checks)
+    assert "3 of 4 tasks [missed]; not on quadruped/stand (140.0 < 200.0 - 50.0)" in text
+    assert "2 of 4 tasks (goal: 3/4 of the tasks, here 3 of 4) [missed]; not on quadruped/stand, quadruped/walk" in text
+
+    default = main["aggregate"]["expansion"]["expert_normalized"]
+    default["iqm"] = _estimate(0.15, 0.13, 0.17)  # apart from scratch's, but 1.5 x
+    assert not check_goals(main)["worth_it"]["iqm"]["met"]
+    default["iqm"] = _estimate(0.30, 0.11, 0.40)  # 3 x, but the intervals overlap
+    assert not check_goals(main)["worth_it"]["met"]
+    default["iqm"] = _estimate(0.30, 0.25, 0.35)
+    default["domains"]["walker"]["iqm"] = _estimate(0.2, 0.15, 0.3)  # wholly below the warm start's on walker
+    worth = check_goals(main)["worth_it"]
+    assert worth["iqm"]["met"] and not worth["domain"]["met"] and not worth["met"]
+    assert "vs warm 0.450 [0.350, 0.550] [missed] -> [missed]" in describe_checks(check_goals(main))
+
+
+def test_goal_checks_say_which_arms_they_need_instead_of_failing():
+    main = _main()
+    main["arms"] = ["warm", "expansion"]
+    checks = check_goals(main)
+    assert all(
+        checks[name] == {"met": None, "not_checked": "needs the scratch arm"}
+        for name in ("never_hurts", "pays", "worth_it")
+    )
+    assert "- pays: not checked (needs the scratch arm, which did not run)" in describe_checks(checks)
     main["arms"] = ["warm"]
-    assert check_goals(main)["it_pays"] is None and check_goals(main)["no_forgetting_dip"] is not None
+    assert check_goals(main)["never_hurts"]["not_checked"] == "needs the expansion and scratch arms"
+
+    # Without the warm arm, or without walker tasks, only the walker part is left out.
+    main["arms"] = ["scratch", "expansion"]
+    worth = check_goals(main)["worth_it"]
+    assert worth["domain"] == {"name": "walker", "met": None, "not_checked": "needs the warm arm"} and worth["met"]
+    assert "on walker not checked (needs the warm arm, which did not run) -> [met]" in describe_checks(
+        check_goals(main)
+    )
+    main["arms"] = ["scratch", "warm", "expansion"]
+    main["aggregate"]["expansion"]["expert_normalized"]["domains"] = {}
+    assert check_goals(main)["worth_it"]["domain"]["not_checked"] == "needs walker tasks"
 
 
 # One real, tiny study.
@@ -274,13 +447,19 @@ def _config(tmp_path, pretrained_dir, **changes):
     return FinetuneStudyConfig(**{**settings, **changes})
 
 
+@pytest.fixture
+def few_resamples(monkeypatch):
+    """The study's bootstrap with few resamples: these tests check what is reported, not how precisely."""
+    monkeypatch.setattr(finetuning_results, "BOOTSTRAP", FEW)
+
+
 def _study(config, tmp_path):
     results = run_finetune_study(config, ROOT)
     report_study(results, tmp_path / "study.json", tmp_path / "study.png")
     return results
 
 
-def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monkeypatch, capsys):
+def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monkeypatch, capsys, few_resamples):
     config = _config(tmp_path, pretrained_dir)
 
     def no_pretraining(*args, **kwargs):
@@ -297,23 +476,35 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
         assert run["final_return"] == run["returns"][-1] >= 0  # walker stand rewards lie in [0, 1]
         assert run["warm_start"] == study.recorded_warm_start(run["arm"])
     assert written["warm_starts"]["warm-anchor"]["anchor"] is None
-    assert written["config"]["eval_episodes"] == {"walker": 1, "quadruped": 10}
+    assert written["config"]["eval_episodes"] == {**study.EVAL_EPISODES, "walker": 1}
+    assert written["config"]["bootstrap"] == asdict(FEW)
     ablation = {"arms": ["warm", "warm-anchor"], "tasks": ["walker/stand"], "seeds": [0]}
     assert written["config"]["blocks"]["ablation"] == ablation
 
     main = written["blocks"]["main"]
     warm = next(run for run in written["runs"] if run["arm"] == "warm")
+    assert main["default_arm"] == study.DEFAULT_ARM == written["checks"]["default_arm"]
     # One task, one seed: the IQM is that run's return, every resample alike.
-    assert main["aggregate"]["warm"]["final"] == {"iqm": warm["final_return"], "ci": [warm["final_return"]] * 2}
+    final, score = warm["final_return"], warm["final_return"] / 984.0
+    assert main["aggregate"]["warm"]["final"] == {"iqm": {"value": final, "ci": [final, final]}}
+    assert main["aggregate"]["warm"]["expert_normalized"]["iqm"] == {"value": score, "ci": [score, score]}
     assert main["aggregate"]["warm"]["curve"]["iqm"] == warm["returns"]
     assert main["per_task"][0]["warm"]["initial"] == {"mean": warm["returns"][0], "std": 0.0}
-    assert written["checks"]["no_forgetting_dip"]["of"] == 1 and written["checks"]["it_pays"]["of"] == 1
+    assert main["per_task"][0]["warm"]["expert_normalized"] == {"mean": score, "std": 0.0}
+    assert main["improvement"]["arm"] == "warm" and main["improvement"]["over"] == "scratch"
+    assert written["checks"]["never_hurts"]["of"] == 1 and written["checks"]["pays"]["of"] == 1
+    assert written["checks"]["worth_it"]["met"] is not None
     assert (tmp_path / "study.png").stat().st_size > 10_000
+    assert (tmp_path / "study_profile.png").stat().st_size > 10_000
 
     out = capsys.readouterr().out
     assert "| domain | task | SAC from scratch | plain hand-off | warm start | step 0: scratch / plain / warm |" in out
     assert "| IQM [95 % CI] | 1 tasks x 1 seeds |" in out and "warm start without anchor" in out
-    assert "- no forgetting dip (every evaluation >= 0.9 x step 0): " in out and "- it pays (" in out
+    assert (
+        "| IQM [95 % CI] | expert-normalised | " in out and "| optimality gap [95 % CI] | expert-normalised | " in out
+    )
+    assert "- never hurts (warm's final >= " in out and "- pays (" in out and "- worth it (" in out
+    assert "Probability of improvement, P(warm > scratch) on the expert-normalised scores: " in out
 
     # A second call finds every run in the cache and trains nothing.
     def no_training(*args, **kwargs):
@@ -325,13 +516,16 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
     assert len(load_json(folder / "runs.json")) == 4
 
 
-def test_the_expansion_arms_fine_tune_through_policy_expansion(tmp_path, pretrained_dir):
+def test_the_expansion_arms_fine_tune_through_policy_expansion(tmp_path, pretrained_dir, few_resamples):
     config = _config(tmp_path, pretrained_dir, arms=list(study.EXPANSION_ARMS), ablation_arms=[])
     results = _study(config, tmp_path)
     assert sorted(run["arm"] for run in results["runs"]) == sorted(study.EXPANSION_ARMS)
     for run in results["runs"]:
         assert run["timesteps"] == [0, 150, 300] and run["final_return"] >= 0 and run["warm_start"] is None
     assert study.arm_label("expansion") == "policy expansion"
+    # Without the default arm and scratch the goals are not checked, and there is no improvement to measure.
+    assert results["checks"]["pays"] == {"met": None, "not_checked": "needs the warm and scratch arms"}
+    assert results["blocks"]["main"]["improvement"] is None
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,4 @@
-"""The fine-tuning study's report: its JSON, markdown tables, goal checks in words, and figure."""
+"""The fine-tuning study's report: its JSON, markdown tables, goal checks in words, and figures."""
 
 from __future__ import annotations
 
@@ -8,89 +8,197 @@ from typing import Any
 
 import numpy as np
 
-from sb3_semdice.common.aggregate import CONFIDENCE
 from sb3_semdice.experiments.finetuning import ARMS, SCRATCH, WARM, arm_label, run_key
-from sb3_semdice.experiments.finetuning_results import DIP_FLOOR, DIP_TASKS
+from sb3_semdice.experiments.finetuning_results import WORTH_IT_FACTOR
 from sb3_semdice.experiments.grid import save_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 
 
 def report_study(results: dict[str, Any], out: Path, figure: Path) -> None:
     """
-    Write the results (:func:`~sb3_semdice.experiments.finetuning_results.run_finetune_study`) to ``out`` and their
-    figure to ``figure``, and print each block's table, the goal checks and the timing.
+    Write the results (:func:`~sb3_semdice.experiments.finetuning_results.run_finetune_study`) to ``out``, their
+    figure to ``figure`` and the performance profiles beside it (:func:`profile_path`), and print each block's table,
+    the goal checks and the timing.
     """
     save_json(out, results)
     plot_study(results, figure)
+    profiles = profile_path(figure)
+    plot_profiles(results, profiles)
     for name, summary in results["blocks"].items():
-        print(f"\n{name.capitalize()} block: final evaluation return, mean ± std over seeds")
+        print(f"\n{name.capitalize()} block: final evaluation return, mean ± std over seeds (expert-normalised mean)")
         print(markdown_table(summary))
     print(f"\n{describe_checks(results['checks'])}")
-    print(f"\nWrote {out} and {figure}")
+    improvement = results["blocks"]["main"]["improvement"]
+    if improvement is not None:
+        print(describe_improvement(improvement))
+    print(f"\nWrote {out}, {figure} and {profiles}")
     timing = results["seconds_per_1k_steps"]
     print("Wall-clock seconds per 1000 steps: " + ", ".join(f"{name} {value:.1f}" for name, value in timing.items()))
 
 
 def describe_checks(checks: dict[str, Any]) -> str:
     """:return: the goal checks, with their numbers, as lines for the terminal"""
-    lines = ["Goals (warm start, main block; only the tasks run count):"]
-    dip = checks["no_forgetting_dip"]
-    if dip is None:
-        lines.append(f"- no forgetting dip: not checked (needs the {WARM} arm on one of {', '.join(DIP_TASKS)})")
-    else:
-        worst = ", ".join(
-            f"{task} {describe_ratio(value['worst_ratio'])} at step {value['at_step']}"
-            for task, value in dip["tasks"].items()
-        )
-        lines.append(
-            f"- no forgetting dip (every evaluation >= {DIP_FLOOR} x step 0): {dip['passed']} of {dip['of']} tasks "
-            f"[{'met' if dip['met'] else 'missed'}]; worst ratio {worst}"
-        )
-    pays = checks["it_pays"]
-    if pays is None:
-        lines.append(f"- it pays: not checked (needs the {WARM} and {SCRATCH} arms)")
-        return "\n".join(lines)
-    missed = [task for task, value in pays["tasks"].items() if not value["passed"]]
-    lines.append(
-        f"- it pays (final >= max(step 0, scratch's final)): {pays['passed']} of {pays['of']} tasks "
-        f"(goal: 6 of 8, here {pays['required']} of {pays['of']}) [{'met' if pays['met'] else 'missed'}]"
+    default = checks["default_arm"]
+    return "\n".join(
+        [
+            f"Goals (the default arm, {default}, on the main block; only the tasks run count):",
+            describe_never_hurts(checks["never_hurts"], default),
+            describe_pays(checks["pays"]),
+            describe_worth_it(checks["worth_it"], default),
+        ]
+    )
+
+
+def describe_met(met: bool) -> str:
+    """:return: a check's verdict, as the terminal shows it"""
+    return "[met]" if met else "[missed]"
+
+
+def describe_not_checked(name: str, check: dict[str, Any]) -> str | None:
+    """:return: the line of a check that could not be made, ``None`` for one that was"""
+    return None if check["met"] is not None else f"- {name}: not checked ({check['not_checked']}, which did not run)"
+
+
+def describe_never_hurts(check: dict[str, Any], default: str) -> str:
+    """:return: the "never hurts" check in words: the tasks it holds on, and the numbers where it does not"""
+    skipped = describe_not_checked("never hurts", check)
+    if skipped is not None:
+        return skipped
+    missed = [
+        f"{task} ({value['final']:.1f} < {value['scratch_final']:.1f} - {value['scratch_std']:.1f})"
+        for task, value in check["tasks"].items()
+        if not value["passed"]
+    ]
+    return (
+        f"- never hurts ({default}'s final >= scratch's final - its std over seeds): {check['passed']} of "
+        f"{check['of']} tasks {describe_met(check['met'])}" + (f"; not on {', '.join(missed)}" if missed else "")
+    )
+
+
+def describe_pays(check: dict[str, Any]) -> str:
+    """:return: the "pays" check in words: how many tasks it holds on, of how many needed, and where it does not"""
+    skipped = describe_not_checked("pays", check)
+    if skipped is not None:
+        return skipped
+    missed = [task for task, value in check["tasks"].items() if not value["passed"]]
+    return (
+        f"- pays (final >= max(step 0, scratch's final)): {check['passed']} of {check['of']} tasks (goal: 3/4 of "
+        f"the tasks, here {check['required']} of {check['of']}) {describe_met(check['met'])}"
         + (f"; not on {', '.join(missed)}" if missed else "")
     )
-    iqm = checks["iqm_above_scratch"]
-    lines.append(
-        f"- IQM above scratch's, 95 % intervals apart: {WARM} {describe_iqm(iqm['warm'])} vs {SCRATCH} "
-        f"{describe_iqm(iqm['scratch'])} [{'met' if iqm['met'] else 'missed'}]"
+
+
+def describe_worth_it(check: dict[str, Any], default: str) -> str:
+    """:return: the "worth it" check in words: the IQMs against scratch's, and on its domain against the warm start's"""
+    skipped = describe_not_checked("worth it", check)
+    if skipped is not None:
+        return skipped
+    iqm, domain = check["iqm"], check["domain"]
+    ratio = "" if iqm["ratio"] is None else f", {iqm['ratio']:.1f}x"
+    line = (
+        f"- worth it (IQM of the expert-normalised scores >= {WORTH_IT_FACTOR:g} x scratch's, intervals apart): "
+        f"{default} {describe_estimate(iqm['arm'], 3)} vs {SCRATCH} {describe_estimate(iqm['scratch'], 3)}{ratio} "
+        f"{describe_met(iqm['met'])}; "
     )
-    return "\n".join(lines)
+    if domain["met"] is None:
+        line += f"on {domain['name']} not checked ({domain['not_checked']}, which did not run)"
+    else:
+        line += (
+            f"on {domain['name']} no worse than {WARM} (intervals overlap or better): {default} "
+            f"{describe_estimate(domain['arm'], 3)} vs {WARM} {describe_estimate(domain['warm'], 3)} "
+            f"{describe_met(domain['met'])}"
+        )
+    return line + f" -> {describe_met(check['met'])}"
 
 
-def describe_ratio(ratio: float | None) -> str:
-    """:return: a ratio to the step-0 return, ``n/a`` where that return was not positive"""
-    return "n/a" if ratio is None else f"{ratio:.2f}"
+def describe_improvement(improvement: dict[str, Any]) -> str:
+    """:return: the probability that one arm improves on another, with its interval"""
+    return (
+        f"Probability of improvement, P({improvement['arm']} > {improvement['over']}) on the expert-normalised "
+        f"scores: {describe_estimate(improvement, 2)}"
+    )
 
 
-def describe_iqm(value: dict[str, Any]) -> str:
-    """:return: an IQM with its interval, as ``412.3 [380.1, 440.0]``"""
-    return f"{value['iqm']:.1f} [{value['ci'][0]:.1f}, {value['ci'][1]:.1f}]"
+def describe_estimate(value: dict[str, Any], digits: int = 1) -> str:
+    """:return: an aggregate with its interval, as ``412.3 [380.1, 440.0]``"""
+    low, high = value["ci"]
+    return f"{value['value']:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
 def markdown_table(summary: dict[str, Any]) -> str:
-    """:return: a block's final returns (mean ± std over seeds) and step-0 means per task, and its IQMs, in markdown"""
+    """
+    :return: a block's final returns (mean ± std over seeds, and the mean expert-normalised score) and step-0 means per
+        task, and its aggregates (the IQMs, the optimality gap and the area under the curve over step 0), in markdown
+    """
     arms = summary["arms"]
     lines = [
         f"| domain | task | {' | '.join(arm_label(arm) for arm in arms)} | step 0: {' / '.join(arms)} |",
         f"|---|---|{'---|' * (len(arms) + 1)}",
     ]
     for row in summary["per_task"]:
-        cells = [f"{row[arm]['mean']:.1f} ± {row[arm]['std']:.1f}" for arm in arms]
+        cells = [
+            f"{row[arm]['mean']:.1f} ± {row[arm]['std']:.1f} ({row[arm]['expert_normalized']['mean']:.3f})"
+            for arm in arms
+        ]
         initial = " / ".join(f"{row[arm]['initial']['mean']:.1f}" for arm in arms)
         lines.append(f"| {row['domain']} | {row['task']} | {' | '.join(cells)} | {initial} |")
-    iqms = [describe_iqm(summary["aggregate"][arm]["final"]) for arm in arms]
+    aggregates = [summary["aggregate"][arm] for arm in arms]
     grid = f"{len(summary['tasks'])} tasks x {len(summary['seeds'])} seeds"
+    iqms = [describe_estimate(value["final"]["iqm"]) for value in aggregates]
     lines.append(f"| IQM [95 % CI] | {grid} | {' | '.join(iqms)} | |")
-    areas = [f"{summary['aggregate'][arm]['normalised_area']:.3f}" for arm in arms]
+    scores = [value["expert_normalized"] for value in aggregates]
+    score_iqms = [describe_estimate(value["iqm"], 3) for value in scores]
+    lines.append(f"| IQM [95 % CI] | expert-normalised | {' | '.join(score_iqms)} | |")
+    gaps = [describe_estimate(value["optimality_gap"], 3) for value in scores]
+    lines.append(f"| optimality gap [95 % CI] | expert-normalised | {' | '.join(gaps)} | |")
+    areas = [f"{value['normalised_area']:.3f}" for value in aggregates]
     lines.append(f"| return / step 0, mean after step 0 | | {' | '.join(areas)} | |")
     return "\n".join(lines)
+
+
+def profile_path(figure: Path) -> Path:
+    """:return: where the performance profiles go: beside the study's figure, as ``<its stem>_profile<its suffix>``"""
+    return figure.with_name(f"{figure.stem}_profile{figure.suffix}")
+
+
+def plot_profiles(results: dict[str, Any], path: Path) -> None:
+    """
+    One panel per block: each arm's performance profile (rliable's: the fraction of its runs, over tasks x seeds,
+    whose expert-normalised final score exceeds each threshold) with its bootstrap band.
+
+    :param results: the study's results, as written to its JSON
+    """
+    plt = pyplot()
+    # rliable's plotting imports pyplot itself: only once pyplot() has chosen the file-only backend.
+    from rliable import plot_utils
+
+    summaries = results["blocks"]
+    fig, axes = plt.subplots(1, len(summaries), figsize=(5.5 * len(summaries), 4.2), squeeze=False)
+    colours = {arm_label(arm): f"C{index}" for index, arm in enumerate(ARMS)}
+    for ax, (name, summary) in zip(axes[0], summaries.items(), strict=True):
+        profiles = {arm_label(arm): profile for arm, profile in summary["profile"]["arms"].items()}
+        plot_utils.plot_performance_profiles(
+            {label: np.array(profile["fraction"]) for label, profile in profiles.items()},
+            np.array(summary["profile"]["thresholds"]),
+            performance_profile_cis={
+                label: (np.array(profile["low"]), np.array(profile["high"])) for label, profile in profiles.items()
+            },
+            colors={label: colours[label] for label in profiles},
+            ax=ax,
+            xlabel="expert-normalised final score τ",
+            ylabel="fraction of runs with score > τ",
+            labelsize="medium",
+            ticklabelsize="small",
+        )
+        ax.set_title(f"{name}: {len(summary['tasks'])} tasks x {len(summary['seeds'])} seeds", fontsize="medium")
+        ax.legend(fontsize="small")
+    confidence = results["config"]["bootstrap"]["confidence"]
+    fig.suptitle(
+        f"Performance profiles: return / URLB's expert return, stratified bootstrap {confidence:.0%} bands",
+        fontsize="medium",
+    )
+    fig.tight_layout()
+    save_figure(fig, path, dpi=120)
 
 
 def plot_study(results: dict[str, Any], path: Path) -> None:
@@ -144,7 +252,8 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
     )
     fig.suptitle(
         f"SAC fine-tuning after {config['pretrain_steps']:,} reward-free SEMDICE steps: tasks mean ± std over seeds, "
-        f"IQM with a bootstrap {CONFIDENCE:.0%} band\ndeterministic policy, episodes per evaluation: {episodes}",
+        f"IQM with a bootstrap {config['bootstrap']['confidence']:.0%} band\n"
+        f"deterministic policy, episodes per evaluation: {episodes}",
         fontsize="medium",
     )
     legend_rows = math.ceil(len(handles) / 4)

@@ -1,23 +1,34 @@
 """
 The fine-tuning study (:mod:`sb3_semdice.experiments.finetuning`) run end to end, and its results.
 
-Each block reports per task the mean ± std over seeds, and per arm the interquartile mean (IQM) of the returns pooled
-over tasks x seeds with a stratified bootstrap 95 % interval (:mod:`sb3_semdice.common.aggregate`), of the final
-returns and along the evaluation curve, and the area under the curve normalised by the step-0 return
-(:func:`normalised_area`). The warm start's goals are checked on the main block (:func:`check_goals`).
+Each block reports per task the mean ± std over seeds of the final return and of its expert-normalised score (the
+return over URLB's expert return, :mod:`sb3_semdice.experiments.expert_scores`). Per arm it aggregates over tasks x
+seeds with rliable (Agarwal et al., NeurIPS 2021, "Deep Reinforcement Learning at the Edge of the Statistical
+Precipice"), each aggregate with a stratified bootstrap 95 % interval (``BOOTSTRAP``): the interquartile mean (IQM)
+of the final returns and of each evaluation along the curve; on the expert-normalised final scores the IQM (pooled
+and per domain), the optimality gap (how far the scores fall short of the expert's, 1.0) and the performance profile.
+It also reports the area under the curve normalised by the step-0 return (:func:`normalised_area`) and the
+probability that the default arm improves on scratch (:func:`improvement_probability`). The default arm's goals are
+checked on the main block (:func:`check_goals`).
 """
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rliable import library as rly
+from rliable import metrics
 
-from sb3_semdice.common.aggregate import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE, iqm_with_interval
+from sb3_semdice.experiments.expert_scores import expert_normalized
 from sb3_semdice.experiments.finetuning import (
+    DEFAULT_ARM,
     SCRATCH,
     WARM,
     FinetuneStudyConfig,
@@ -30,11 +41,35 @@ from sb3_semdice.experiments.finetuning import (
 from sb3_semdice.experiments.finetuning_runs import adopt_pretrained, cache_folder, run_settings, run_study
 from sb3_semdice.experiments.grid import relative_to, save_json
 
-# The warm start's goals: no evaluation below this fraction of its step-0 return on these tasks ...
-DIP_FLOOR = 0.9
-DIP_TASKS = ("walker/stand", "walker/walk", "walker/flip")
-# ... and a final return above both its step-0 return and scratch's on this fraction of the tasks (6 of 8).
+
+@dataclass(frozen=True)
+class Bootstrap:
+    """
+    rliable's stratified bootstrap: each task's seeds resampled with replacement, the tasks kept.
+
+    :param resamples: bootstrap resamples
+    :param confidence: the intervals' coverage, in (0, 1)
+    :param seed: the seed of numpy's global generator, from which rliable draws the resamples
+    """
+
+    resamples: int = 2000
+    confidence: float = 0.95
+    seed: int = 0
+
+
+BOOTSTRAP = Bootstrap()
+# The optimality gap's threshold: the expert's normalised score.
+EXPERT_SCORE = 1.0
+# Thresholds of a performance profile, from 0 to the block's highest score.
+PROFILE_THRESHOLDS = 101
+# The default arm's goals: its final return reaches both its step-0 return and scratch's on this fraction of the
+# tasks (9 of 12) ...
 PAYS_FRACTION = 0.75
+# ... and its IQM is this many times scratch's, and on this domain no worse than the warm start's.
+WORTH_IT_FACTOR = 2.0
+WORTH_IT_DOMAIN = "walker"
+# The forgetting-dip floor (a fraction of the step-0 return) that the warm-start tuning draws.
+DIP_FLOOR = 0.9
 
 
 def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any]:
@@ -44,7 +79,8 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
     :param root: the folder that the results record ``pretrained_dir`` relative to (the repository)
     :return: the results: the ``config`` (the run settings, ``pretrained_dir``, the blocks, the device and the
         bootstrap's settings), each arm's ``warm_starts``, ``seconds_per_1k_steps``, ``pretrain_seconds``, the
-        ``blocks``' summaries (:func:`summarise_block`), the main block's goal ``checks`` and every one of the ``runs``
+        ``blocks``' summaries (:func:`summarise_block`; the main one also names the ``default_arm``), the main
+        block's goal ``checks`` and every one of the ``runs``
     """
     # Nothing here renders; dm-control reads MUJOCO_GL when the first environment is made.
     os.environ.setdefault("MUJOCO_GL", "disable")
@@ -64,11 +100,11 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
     runs = [cache[run_key(*run)] for run in grid]
     pretrain_keys = [pretrain_key(domain, seed) for domain, seed in pretrained]
     pretrain_seconds = {key: cache[key]["seconds"] for key in pretrain_keys if key in cache}
-    summaries = {name: summarise_block(cache, block) for name, block in blocks.items()}
+    summaries = {name: summarise_block(cache, block, BOOTSTRAP) for name, block in blocks.items()}
+    summaries["main"] = {"default_arm": DEFAULT_ARM, **summaries["main"]}
     selection = {name: {key: summary[key] for key in ("arms", "tasks", "seeds")} for name, summary in summaries.items()}
-    bootstrap = {"resamples": BOOTSTRAP_RESAMPLES, "confidence": CONFIDENCE, "seed": BOOTSTRAP_SEED}
     return {
-        "config": {**settings, "blocks": selection, "device": config.device, "bootstrap": bootstrap},
+        "config": {**settings, "blocks": selection, "device": config.device, "bootstrap": asdict(BOOTSTRAP)},
         "warm_starts": {
             arm: recorded_warm_start(arm, config.warm_start) for arm in dict.fromkeys(a for _, _, a, _ in grid)
         },
@@ -98,98 +134,309 @@ def normalised_area(curves: list[np.ndarray]) -> float:
     return float(np.concatenate([(returns[:, 1:] / returns[:, :1]).ravel() for returns in curves]).mean())
 
 
-def summarise_block(cache: dict[str, Any], block: dict[str, Any]) -> dict[str, Any]:
+@contextmanager
+def seeded_global_rng(seed: int) -> Iterator[None]:
     """
-    :return: the block's arms, tasks and seeds; ``per_task``: per task and arm the mean and std (over seeds, ddof 0)
-        of the final return and of the return before fine-tuning (``initial``), and the mean ``curve``; ``aggregate``:
-        per arm the IQM over tasks x seeds of the final returns and of each evaluation, with their 95 % intervals
+    Seed numpy's global generator for the block, and restore its state after: rliable draws its resamples from it
+    (its ``random_state`` argument does not reach the draws), and nothing else should change with the report.
     """
-    curves = {arm: block_curves(cache, block, arm) for arm in block["arms"]}
-    per_task = []
-    for index, (domain, task) in enumerate(block["tasks"]):
-        row: dict[str, Any] = {"domain": domain, "task": task}
-        for arm in block["arms"]:
-            returns = curves[arm][index]
-            row[arm] = {
-                "mean": float(returns[:, -1].mean()),
-                "std": float(returns[:, -1].std()),
-                "n_seeds": len(returns),
-                "initial": {"mean": float(returns[:, 0].mean()), "std": float(returns[:, 0].std())},
-                "curve": returns.mean(axis=0).tolist(),
-            }
-        per_task.append(row)
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+def interval_estimate(
+    scores: np.ndarray | list[np.ndarray], statistic: Callable[..., np.ndarray], bootstrap: Bootstrap = BOOTSTRAP
+) -> tuple[np.ndarray, np.ndarray]:
+    """
+    rliable's ``get_interval_estimates`` for one arm's scores, with the bootstrap's settings and seed.
+
+    :param scores: shape (seeds, tasks, ...); or a list of such arrays (e.g. two arms'), each resampled independently
+    :param statistic: maps the scores (each array of the list, in order) to a 1-D array of aggregates
+    :return: the aggregates, and their intervals: shape (2, aggregates), the lower ends first
+    """
+    with seeded_global_rng(bootstrap.seed):
+        points, intervals = rly.get_interval_estimates(
+            {"scores": scores}, statistic, reps=bootstrap.resamples, confidence_interval_size=bootstrap.confidence
+        )
+    return np.asarray(points["scores"]), np.asarray(intervals["scores"])
+
+
+def iqm(scores: np.ndarray) -> np.ndarray:
+    """:return: rliable's IQM of the scores (seeds, tasks), as the 1-D array that its bootstrap takes"""
+    return np.array([metrics.aggregate_iqm(scores)])
+
+
+def iqm_and_optimality_gap(scores: np.ndarray) -> np.ndarray:
+    """:return: rliable's IQM and optimality gap (below the expert's score, ``EXPERT_SCORE``) of the scores"""
+    return np.array([metrics.aggregate_iqm(scores), metrics.aggregate_optimality_gap(scores, EXPERT_SCORE)])
+
+
+def iqm_per_evaluation(curves: np.ndarray) -> np.ndarray:
+    """:return: rliable's IQM of each evaluation of the curves (seeds, tasks, evaluations)"""
+    return np.array([metrics.aggregate_iqm(curves[..., index]) for index in range(curves.shape[-1])])
+
+
+def estimate(value: float, interval: np.ndarray) -> dict[str, Any]:
+    """:return: an aggregate as the results hold it: its ``value`` and its interval ``ci`` (low, high)"""
+    return {"value": float(value), "ci": [float(interval[0]), float(interval[1])]}
+
+
+def improvement_probability(
+    scores_x: np.ndarray, scores_y: np.ndarray, bootstrap: Bootstrap = BOOTSTRAP
+) -> dict[str, Any]:
+    """
+    rliable's probability of improvement of arm X over arm Y: the probability that a run of X scores above a run of Y
+    on the same task (the Mann-Whitney U statistic over their pairs of seeds), averaged over the tasks.
+
+    :param scores_x: X's scores, shape (seeds, tasks)
+    :param scores_y: Y's scores on the same tasks, shape (seeds, tasks); its seeds may be other ones
+    :param bootstrap: the interval's bootstrap, which resamples each arm's seeds independently
+    :return: the probability as an :func:`estimate` (0.5: neither arm is better)
+    """
+
+    def probability(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.array([metrics.probability_of_improvement(x, y)])
+
+    (value,), interval = interval_estimate([scores_x, scores_y], probability, bootstrap)
+    return estimate(value, interval[:, 0])
+
+
+def performance_profiles(scores: dict[str, np.ndarray], bootstrap: Bootstrap = BOOTSTRAP) -> dict[str, Any]:
+    """
+    rliable's performance profiles (score distributions): per arm, the fraction of its runs, over tasks x seeds,
+    whose score exceeds each threshold, with its interval.
+
+    :param scores: per arm, its scores, shape (seeds, tasks)
+    :return: the ``thresholds`` (from 0 to the highest score) and, per arm, the profile's ``fraction`` and its
+        interval ``low`` and ``high``, one of each per threshold
+    """
+    highest = max(float(arm_scores.max()) for arm_scores in scores.values())
+    thresholds = np.linspace(0.0, highest if highest > 0 else EXPERT_SCORE, PROFILE_THRESHOLDS)
+    profiles = {}
+    for arm, arm_scores in scores.items():
+        # One arm at a time, so that an arm's interval does not depend on the arms drawn before it.
+        with seeded_global_rng(bootstrap.seed):
+            fractions, intervals = rly.create_performance_profile(
+                {arm: arm_scores}, thresholds, reps=bootstrap.resamples, confidence_interval_size=bootstrap.confidence
+            )
+        low, high = intervals[arm]
+        profiles[arm] = {"fraction": fractions[arm].tolist(), "low": low.tolist(), "high": high.tolist()}
+    return {"thresholds": thresholds.tolist(), "arms": profiles}
+
+
+def arm_aggregate(
+    curves: np.ndarray, scores: np.ndarray, domains: list[str], timesteps: list[int], bootstrap: Bootstrap = BOOTSTRAP
+) -> dict[str, Any]:
+    """
+    :param curves: the arm's evaluation returns, shape (seeds, tasks, evaluations)
+    :param scores: its expert-normalised final scores, shape (seeds, tasks)
+    :param domains: each task's domain
+    :param timesteps: the steps of the evaluations
+    :return: ``final``: the IQM of the final returns; ``expert_normalized``: the IQM and the optimality gap of the
+        scores, and the IQM of each domain's; ``normalised_area`` (:func:`normalised_area`); ``curve``: the IQM of
+        each evaluation's returns with its interval; every aggregate over tasks x seeds, as an :func:`estimate`
+    """
+    (final,), final_interval = interval_estimate(curves[..., -1], iqm, bootstrap)
+    (score_iqm, gap), score_intervals = interval_estimate(scores, iqm_and_optimality_gap, bootstrap)
+    per_domain = {}
+    for domain in dict.fromkeys(domains):
+        columns = [index for index, name in enumerate(domains) if name == domain]
+        (value,), interval = interval_estimate(scores[:, columns], iqm, bootstrap)
+        per_domain[domain] = {"iqm": estimate(value, interval[:, 0])}
+    curve, (low, high) = interval_estimate(curves, iqm_per_evaluation, bootstrap)
+    return {
+        "final": {"iqm": estimate(final, final_interval[:, 0])},
+        "expert_normalized": {
+            "iqm": estimate(score_iqm, score_intervals[:, 0]),
+            "optimality_gap": estimate(gap, score_intervals[:, 1]),
+            "domains": per_domain,
+        },
+        "normalised_area": normalised_area(list(np.moveaxis(curves, 1, 0))),
+        "curve": {"timesteps": timesteps, "iqm": curve.tolist(), "low": low.tolist(), "high": high.tolist()},
+    }
+
+
+def task_summary(returns: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
+    """
+    :param returns: one arm's evaluation returns on one task, shape (seeds, evaluations)
+    :param scores: the same returns expert-normalised
+    :return: the mean and std over seeds (ddof 0) of the final return, of its ``expert_normalized`` score and of the
+        return before fine-tuning (``initial``), the ``n_seeds`` and the mean ``curve``
+    """
+    return {
+        "mean": float(returns[:, -1].mean()),
+        "std": float(returns[:, -1].std()),
+        "n_seeds": len(returns),
+        "expert_normalized": {"mean": float(scores[:, -1].mean()), "std": float(scores[:, -1].std())},
+        "initial": {"mean": float(returns[:, 0].mean()), "std": float(returns[:, 0].std())},
+        "curve": returns.mean(axis=0).tolist(),
+    }
+
+
+def summarise_block(cache: dict[str, Any], block: dict[str, Any], bootstrap: Bootstrap = BOOTSTRAP) -> dict[str, Any]:
+    """
+    :param cache: the finished runs, by :func:`~sb3_semdice.experiments.finetuning.run_key`
+    :param block: the block's ``arms``, ``tasks`` ((domain, task) pairs) and ``seeds``
+    :param bootstrap: the settings of every interval
+    :return: the block's arms, tasks and seeds; ``per_task``: per task and arm its :func:`task_summary`;
+        ``aggregate``: per arm its :func:`arm_aggregate`; ``profile``: the arms' :func:`performance_profiles` of the
+        expert-normalised final scores; ``improvement``: the probability that ``DEFAULT_ARM`` improves on scratch
+        (:func:`improvement_probability`), ``None`` unless the block has both
+    """
+    domains = [domain for domain, _ in block["tasks"]]
+    curves = {arm: np.stack(block_curves(cache, block, arm), axis=1) for arm in block["arms"]}
+    normalized = {
+        arm: np.stack(
+            [
+                expert_normalized(domain, task, arm_curves[:, index])
+                for index, (domain, task) in enumerate(block["tasks"])
+            ],
+            axis=1,
+        )
+        for arm, arm_curves in curves.items()
+    }
+    per_task = [
+        {
+            "domain": domain,
+            "task": task,
+            **{arm: task_summary(curves[arm][:, index], normalized[arm][:, index]) for arm in block["arms"]},
+        }
+        for index, (domain, task) in enumerate(block["tasks"])
+    ]
     first_domain, first_task = block["tasks"][0]
     timesteps = cache[run_key(first_domain, first_task, block["arms"][0], block["seeds"][0])]["timesteps"]
-    aggregate = {}
-    for arm, scores in curves.items():
-        final, final_low, final_high = iqm_with_interval([returns[:, -1] for returns in scores])
-        # Curves: one IQM and interval per evaluation.
-        iqm, low, high = (np.asarray(values) for values in iqm_with_interval(scores))
-        aggregate[arm] = {
-            "final": {"iqm": final, "ci": [final_low, final_high]},
-            "normalised_area": normalised_area(scores),
-            "curve": {"timesteps": timesteps, "iqm": iqm.tolist(), "low": low.tolist(), "high": high.tolist()},
+    scores = {arm: arm_scores[..., -1] for arm, arm_scores in normalized.items()}
+    improvement = None
+    if DEFAULT_ARM in scores and SCRATCH in scores:
+        improvement = {
+            "arm": DEFAULT_ARM,
+            "over": SCRATCH,
+            **improvement_probability(scores[DEFAULT_ARM], scores[SCRATCH], bootstrap),
         }
-    tasks = [f"{domain}/{task}" for domain, task in block["tasks"]]
     return {
         "arms": block["arms"],
-        "tasks": tasks,
+        "tasks": [f"{domain}/{task}" for domain, task in block["tasks"]],
         "seeds": block["seeds"],
         "per_task": per_task,
-        "aggregate": aggregate,
+        "aggregate": {
+            arm: arm_aggregate(curves[arm], scores[arm], domains, timesteps, bootstrap) for arm in block["arms"]
+        },
+        "profile": performance_profiles(scores, bootstrap),
+        "improvement": improvement,
     }
+
+
+def not_checked(arms: list[str], needed: list[str]) -> dict[str, Any] | None:
+    """:return: a check that needs arms which did not run, saying which; ``None`` when they all ran"""
+    missing = [arm for arm in needed if arm not in arms]
+    if not missing:
+        return None
+    return {"met": None, "not_checked": f"needs the {' and '.join(missing)} arm{'s' if len(missing) > 1 else ''}"}
 
 
 def check_goals(main: dict[str, Any]) -> dict[str, Any]:
     """
-    The warm start's goals, on the main block's tasks (only the tasks run count).
+    The default arm's goals, on the main block's tasks (only the tasks run count).
 
-    :param main: the main block's summary (:func:`summarise_block`)
-    :return: ``no_forgetting_dip`` (per task of ``DIP_TASKS`` the worst ratio of an evaluation's mean return to the
-        step-0 mean), ``it_pays`` (per task whether the final mean reaches both the step-0 mean and scratch's
-        final mean) and ``iqm_above_scratch`` (the final IQMs' intervals), each with ``passed`` of ``of`` and
-        whether it is ``met``; a goal whose arms did not run is ``None``
+    :param main: the main block's summary (:func:`summarise_block`, with its ``default_arm``)
+    :return: the ``default_arm`` and its checks :func:`never_hurts`, :func:`it_pays` and :func:`worth_it`, each with
+        whether it is ``met``; a check whose arms did not run has ``met`` ``None`` and says why (``not_checked``)
     """
-    arms = main["arms"]
+    default, arms = main["default_arm"], main["arms"]
     rows = {f"{row['domain']}/{row['task']}": row for row in main["per_task"]}
-    checks: dict[str, Any] = {"no_forgetting_dip": None, "it_pays": None, "iqm_above_scratch": None}
-    if WARM not in arms:
-        return checks
-    dips = {}
-    for task in (task for task in DIP_TASKS if task in rows):
-        curve, initial = rows[task][WARM]["curve"], rows[task][WARM]["initial"]["mean"]
-        worst = int(np.argmin(curve))
-        dips[task] = {
-            "worst_ratio": curve[worst] / initial if initial > 0 else None,
-            "at_step": main["aggregate"][WARM]["curve"]["timesteps"][worst],
-            "passed": bool(curve[worst] >= DIP_FLOOR * initial),
-        }
-    if dips:
-        passed = sum(dip["passed"] for dip in dips.values())
-        checks["no_forgetting_dip"] = {"tasks": dips, "passed": passed, "of": len(dips), "met": passed == len(dips)}
-    if SCRATCH not in arms:
-        return checks
-    pays = {
+    missing = not_checked(arms, [default, SCRATCH])
+    return {
+        "default_arm": default,
+        "never_hurts": missing or never_hurts(rows, default),
+        "pays": missing or it_pays(rows, default),
+        "worth_it": missing or worth_it(main, default),
+    }
+
+
+def never_hurts(rows: dict[str, dict[str, Any]], default: str) -> dict[str, Any]:
+    """
+    :param rows: the block's ``per_task`` rows, by ``domain/task``
+    :param default: the arm checked
+    :return: per task whether the arm's final mean reaches scratch's final mean less scratch's std over seeds, and
+        how many do: ``met`` on every task
+    """
+    tasks = {
         task: {
-            "final": row[WARM]["mean"],
-            "initial": row[WARM]["initial"]["mean"],
+            "final": row[default]["mean"],
             "scratch_final": row[SCRATCH]["mean"],
-            "passed": bool(row[WARM]["mean"] >= max(row[WARM]["initial"]["mean"], row[SCRATCH]["mean"])),
+            "scratch_std": row[SCRATCH]["std"],
+            "passed": bool(row[default]["mean"] >= row[SCRATCH]["mean"] - row[SCRATCH]["std"]),
         }
         for task, row in rows.items()
     }
-    passed = sum(task["passed"] for task in pays.values())
-    required = math.ceil(PAYS_FRACTION * len(pays))
-    checks["it_pays"] = {
-        "tasks": pays,
-        "passed": passed,
-        "of": len(pays),
-        "required": required,
-        "met": passed >= required,
+    passed = sum(task["passed"] for task in tasks.values())
+    return {"tasks": tasks, "passed": passed, "of": len(tasks), "met": passed == len(tasks)}
+
+
+def it_pays(rows: dict[str, dict[str, Any]], default: str) -> dict[str, Any]:
+    """
+    :param rows: the block's ``per_task`` rows, by ``domain/task``
+    :param default: the arm checked
+    :return: per task whether the arm's final mean reaches both the pre-trained actor's step-0 return (the mean of
+        the arm's evaluations before any step) and scratch's final mean, and how many do: ``met`` on ``required``
+        (``PAYS_FRACTION`` of the tasks, rounded up)
+    """
+    tasks = {
+        task: {
+            "final": row[default]["mean"],
+            "initial": row[default]["initial"]["mean"],
+            "scratch_final": row[SCRATCH]["mean"],
+            "passed": bool(row[default]["mean"] >= max(row[default]["initial"]["mean"], row[SCRATCH]["mean"])),
+        }
+        for task, row in rows.items()
     }
-    warm, scratch = main["aggregate"][WARM]["final"], main["aggregate"][SCRATCH]["final"]
-    checks["iqm_above_scratch"] = {"warm": warm, "scratch": scratch, "met": bool(warm["ci"][0] > scratch["ci"][1])}
-    return checks
+    passed = sum(task["passed"] for task in tasks.values())
+    required = math.ceil(PAYS_FRACTION * len(tasks))
+    return {"tasks": tasks, "passed": passed, "of": len(tasks), "required": required, "met": passed >= required}
+
+
+def worth_it(main: dict[str, Any], default: str) -> dict[str, Any]:
+    """
+    :param main: the main block's summary
+    :param default: the arm checked
+    :return: ``iqm``: the arm's and scratch's IQMs of the expert-normalised scores and their ``ratio`` (``None`` for a
+        scratch IQM of 0), ``met`` if the arm's is at least ``WORTH_IT_FACTOR`` times scratch's with the intervals
+        apart; ``domain``: :func:`no_worse_than_warm`; ``met`` if both are (or the domain's part could not be checked)
+    """
+    aggregates = main["aggregate"]
+    arm, scratch = aggregates[default]["expert_normalized"]["iqm"], aggregates[SCRATCH]["expert_normalized"]["iqm"]
+    above = arm["value"] >= WORTH_IT_FACTOR * scratch["value"] and arm["ci"][0] > scratch["ci"][1]
+    ratio = arm["value"] / scratch["value"] if scratch["value"] > 0 else None
+    iqm_check = {"arm": arm, "scratch": scratch, "ratio": ratio, "met": bool(above)}
+    domain_check = no_worse_than_warm(main, default)
+    return {
+        "iqm": iqm_check,
+        "domain": domain_check,
+        "met": bool(iqm_check["met"] and domain_check["met"] is not False),
+    }
+
+
+def no_worse_than_warm(main: dict[str, Any], default: str) -> dict[str, Any]:
+    """
+    :param main: the main block's summary
+    :param default: the arm checked
+    :return: on ``WORTH_IT_DOMAIN`` (its ``name``), the arm's and the warm start's IQMs of the expert-normalised scores,
+        ``met`` unless the arm's interval lies wholly below the warm start's; ``met`` ``None``, and why, without the
+        domain's tasks or the warm arm
+    """
+    missing = not_checked(main["arms"], [WARM])
+    domains = main["aggregate"][default]["expert_normalized"]["domains"]
+    if missing is None and WORTH_IT_DOMAIN not in domains:
+        missing = {"met": None, "not_checked": f"needs {WORTH_IT_DOMAIN} tasks"}
+    if missing is not None:
+        return {"name": WORTH_IT_DOMAIN, **missing}
+    arm = domains[WORTH_IT_DOMAIN]["iqm"]
+    warm = main["aggregate"][WARM]["expert_normalized"]["domains"][WORTH_IT_DOMAIN]["iqm"]
+    return {"name": WORTH_IT_DOMAIN, "arm": arm, "warm": warm, "met": bool(arm["ci"][1] >= warm["ci"][0])}
 
 
 def seconds_per_1k_steps(
