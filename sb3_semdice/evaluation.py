@@ -4,7 +4,8 @@ State entropy of a policy, measured the same way for every method.
 Protocol of :func:`state_entropy`:
 
 * **policy**: the model as trained, stochastic (``deterministic=False``); ``None`` or ``"random"``
-  is the uniform random policy.
+  is the uniform random policy. A skill-conditioned model (CIC) acts under the skills that :class:`SkillPolicy`
+  gives it: drawn as in its pre-training, or one fixed skill.
 * **states**: every observation the policy acts on, s_0 ... s_{T-1}, in complete episodes started
   from ``reset()``: episodes are rolled out until at least ``n_states`` observations are collected,
   and if that overshoots, ``n_states`` of them are drawn uniformly without replacement, so every
@@ -53,7 +54,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 
-from sb3_semdice.baselines import RandomPolicy
+from sb3_semdice.baselines import CIC, RandomPolicy
 from sb3_semdice.common.density import kozachenko_leonenko_entropy
 from sb3_semdice.common.files import atomic_path
 from sb3_semdice.common.validation import is_int
@@ -406,6 +407,76 @@ def state_entropy(
             env.close()
     _check_distinct(scaled, k)
     return kozachenko_leonenko_entropy(th.from_numpy(scaled), k=k)
+
+
+class SkillPolicy:
+    """
+    A CIC model behind SB3's ``predict``, acting under the skills a measurement asks for: with ``skill=None`` as in
+    its pre-training, a fresh skill z ~ U[0, 1]^skill_dim at each episode start and once a skill has lasted
+    ``skill_update_freq`` steps; with a skill (the fine-tuning one, 0.5 in every dimension), under that one alone.
+    ``state_entropy(SkillPolicy(cic), env)`` measures CIC as it behaves in pre-training.
+
+    It acts for one environment, as the protocol's rollout steps it. The current skill and the steps taken under it
+    are ``predict``'s recurrent state, which the rollout hands back at the next step; the skills are drawn from
+    torch's generator, which :func:`collect_states` seeds with its ``seed``, so a seeded measurement draws the same
+    skills every time and leaves the caller's generators as they were.
+
+    :param model: The CIC model.
+    :param skill: ``None`` for the skills of pre-training, or the skill to fix: one float for every dimension, or an
+        array of shape [skill_dim].
+    """
+
+    def __init__(self, model: CIC, skill: float | np.ndarray | None = None):
+        if not isinstance(model, CIC):
+            raise TypeError(f"SkillPolicy acts for a CIC model, not {type(model).__name__}: measure that one directly.")
+        self.model = model
+        self.skill = None if skill is None else np.broadcast_to(np.asarray(skill, dtype=np.float32), model.skill_dim)
+
+    @property
+    def observation_space(self) -> spaces.Space:
+        return self.model.observation_space
+
+    @property
+    def action_space(self) -> spaces.Space:
+        return self.model.action_space
+
+    @property
+    def device(self) -> th.device:
+        return self.model.device
+
+    def get_vec_normalize_env(self) -> Any:
+        return self.model.get_vec_normalize_env()
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        :param observation: One observation of the environment.
+        :param state: The skill and the steps taken under it, as the previous call returned them (``None`` at first).
+        :param episode_start: Whether ``observation`` starts an episode, shape [1].
+        :param deterministic: Whether to return the deterministic action.
+        :return: The action, and the skill it was taken under with the steps taken under it (``None`` for a fixed
+            skill).
+        """
+        if self.skill is not None:
+            return self.model.predict(observation, deterministic=deterministic, skill=self.skill)[0], None
+        skill, steps = self._current_skill(state, episode_start)
+        action, _ = self.model.predict(observation, deterministic=deterministic, skill=skill)
+        return action, (skill, np.array([steps + 1]))
+
+    def _current_skill(
+        self, state: tuple[np.ndarray, ...] | None, episode_start: np.ndarray | None
+    ) -> tuple[np.ndarray, int]:
+        """:return: the skill to act under now and the steps already taken under it, 0 for a fresh one"""
+        if state is not None and not (episode_start is not None and np.any(episode_start)):
+            skill, steps = state
+            if steps[0] < self.model.skill_update_freq:
+                return skill, int(steps[0])
+        return th.rand(self.model.skill_dim).numpy(), 0
 
 
 def _check_callback_arguments(

@@ -1,12 +1,15 @@
 """
 Reward-free pre-training on URLB: SEMDICE vs APT (SAC on a particle-based intrinsic reward) vs the
-uniform random policy, measured by the state entropy of the policy under the evaluation protocol.
+uniform random policy, and on request CIC (``--methods ... cic``: a skill-conditioned SAC on APT's reward in a learned
+embedding), measured by the state entropy of the policy under the evaluation protocol.
 
 Every learning method gets the same network sizes, batch size, learning rate, warm-up, update
 frequency and env-step budget. The policy's state entropy (``sb3_semdice.evaluation.state_entropy``:
 stochastic policy, ``--n-states`` states of complete episodes, k-NN estimate in the shipped per-domain
 units) is measured at step 0 and after every 1/``--eval-points`` of the budget. The random policy does
-not change, so it is measured once per seed and its curve is flat.
+not change, so it is measured once per seed and its curve is flat. CIC is measured as it behaves in pre-training,
+its skills redrawn at every episode start and every 50 steps, and beside that with the skill that fine-tuning fixes
+(0.5 in every dimension).
 
 Each finished run (domain, method, seed, configuration) is cached in ``--cache`` at once, so an
 interrupted benchmark resumes where it stopped and a re-run with the same flags only re-plots.
@@ -25,6 +28,7 @@ Outputs:
      "<domain>": {"<method>": {"steps": [0, ...],                   # env steps of the evaluations
                                "entropy": [[seed values] per step],  # entropy[i][j]: step i, seed j
                                "final_entropy": [per seed],          # = entropy[-1]
+                               # CIC's, also: "entropy_finetuning_skill", "final_entropy_finetuning_skill"
                                "seeds": [...],
                                "steps_per_second": [per seed],      # env steps/s while learning, evals excluded
                                "steps_to_apt_final": int or null}}} # first step whose mean reaches APT's final mean
@@ -58,6 +62,7 @@ from tqdm import tqdm
 from sb3_semdice.envs import DOMAINS
 from sb3_semdice.experiments.grid import check_backend, failure_message, relative_to, run_grid, save_json
 from sb3_semdice.experiments.pretraining import (
+    DEFAULT_METHODS,
     METHODS,
     PretrainingSettings,
     add_steps_to_reach_apt,
@@ -81,7 +86,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=DEFAULTS.steps, help="env-step budget of each run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
-    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS))
     parser.add_argument(
         "--eval-points",
         type=int,
@@ -90,7 +95,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--n-states", type=int, default=DEFAULTS.n_states, help="states per entropy evaluation")
     parser.add_argument("--entropy-k", type=int, default=DEFAULTS.entropy_k, help="neighbour of the entropy estimator")
-    # The budget, the same for SEMDICE and APT.
+    # The budget, the same for every method.
     parser.add_argument(
         "--learning-starts", type=int, default=DEFAULTS.learning_starts, help="uniform random warm-up steps"
     )
@@ -102,15 +107,31 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=DEFAULTS.semdice_kwargs,
         help="SEMDICE keywords that replace its class defaults, as JSON (e.g. '{\"ent_coef\": 1.0}')",
     )
-    # APT: SAC's settings, given explicitly so that its runs are cached under them. SEMDICE's class defaults are the
-    # same (checked below), so the two methods learn with equal networks, batches and learning rates.
-    parser.add_argument("--net-arch", type=int, nargs="+", default=DEFAULTS.net_arch, help="APT's hidden sizes")
-    parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="APT's batch size")
-    parser.add_argument("--learning-rate", type=float, default=DEFAULTS.learning_rate, help="APT's learning rate")
-    parser.add_argument("--gamma", type=float, default=DEFAULTS.gamma, help="APT's discount")
+    # APT and CIC: SAC's settings, given explicitly so that their runs are cached under them. SEMDICE's class defaults
+    # are the same (checked below), so the methods learn with equal networks, batches and learning rates.
+    parser.add_argument(
+        "--net-arch",
+        type=int,
+        nargs="+",
+        default=DEFAULTS.net_arch,
+        help="APT's and CIC's hidden sizes (CIC's encoders' too)",
+    )
+    parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="APT's and CIC's batch size")
+    parser.add_argument(
+        "--learning-rate", type=float, default=DEFAULTS.learning_rate, help="APT's and CIC's learning rate"
+    )
+    parser.add_argument("--gamma", type=float, default=DEFAULTS.gamma, help="APT's and CIC's discount")
     parser.add_argument("--apt-knn-k", type=int, default=DEFAULTS.apt_knn_k, help="APT's k nearest neighbours")
     parser.add_argument(
         "--apt-kwargs", type=json.loads, default=DEFAULTS.apt_kwargs, help="further APT / SAC keywords, as JSON"
+    )
+    # CIC: its own settings are its class defaults, recorded in its runs' configuration, unless told otherwise.
+    parser.add_argument("--cic-knn-k", type=int, default=DEFAULTS.cic_knn_k, help="CIC's k nearest neighbours")
+    parser.add_argument(
+        "--cic-kwargs",
+        type=json.loads,
+        default=DEFAULTS.cic_kwargs,
+        help="further CIC / SAC keywords, as JSON (e.g. '{\"skill_dim\": 16}')",
     )
     # Running.
     parser.add_argument("--device", default=DEFAULTS.device)
@@ -138,12 +159,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--workers / --ray-address: {error}")
     if args.eval_points < 1 or args.steps % args.eval_points:
         parser.error(f"--steps ({args.steps}) must be a positive multiple of --eval-points ({args.eval_points}).")
-    if not isinstance(args.semdice_kwargs, dict):
-        parser.error(f"--semdice-kwargs must be a JSON object of SEMDICE keywords, got {args.semdice_kwargs!r}.")
-    if "semdice" in args.methods and "apt" in args.methods:
+    for method in ("semdice", "apt", "cic"):
+        keywords = getattr(args, f"{method}_kwargs")
+        if not isinstance(keywords, dict):
+            parser.error(f"--{method}-kwargs must be a JSON object of {method.upper()} keywords, got {keywords!r}.")
+    if "semdice" in args.methods and {"apt", "cic"} & set(args.methods):
         for problem in unmatched_settings(settings_of(args)):
             parser.error(
-                f"{problem}: pass the same value to both (--semdice-kwargs and the APT flag), "
+                f"{problem}: pass the same value to both (--semdice-kwargs and the flag of APT and CIC), "
                 "or the comparison is unfair."
             )
     return args

@@ -1,5 +1,6 @@
 """Baselines: APT's intrinsic reward against a hand computation, APT learning without env rewards, the
-random policy, and the URLB pre-training benchmark (its runs, and the command end to end) at a tiny size."""
+random policy, and the URLB pre-training benchmark (its runs, CIC's among them, and the command end to end) at a tiny
+size."""
 
 import inspect
 import json
@@ -19,8 +20,9 @@ from tqdm import tqdm
 
 import sb3_semdice.envs  # noqa: F401  (registers urlb/...)
 from sb3_semdice import SEMDICE
-from sb3_semdice.baselines import APT, APTReplayBuffer, RandomPolicy
+from sb3_semdice.baselines import APT, CIC, APTReplayBuffer, RandomPolicy
 from sb3_semdice.experiments import pretraining
+from sb3_semdice.experiments.defaults import semdice_defaults
 from sb3_semdice.experiments.grid import CorruptJSONError, PermanentRunError, load_json, run_grid, save_json
 from sb3_semdice.experiments.pretraining import PretrainingSettings
 
@@ -327,3 +329,58 @@ def test_the_benchmark_names_a_corrupt_cache_and_runs_it_lacks(tmp_path):
     save_json(cache, {plan[0].key: {"steps": [0, 100], "entropy": [1.0, 1.0]}})
     with pytest.raises(LookupError, match=re.escape(f"{cache} lacks the finished runs walker/random/seed1 ")):
         pretraining.collect(plan, cache)
+
+
+def test_benchmark_runs_cic_measured_as_in_pretraining_and_with_the_fine_tuning_skill(tmp_path, monkeypatch, capsys):
+    main = _command("benchmark_urlb")["main"]
+    output, cache, models = tmp_path / "out.json", tmp_path / "runs.json", tmp_path / "models"
+    argv = [
+        "--methods", "cic", "--steps", "300", "--eval-points", "1", "--seeds", "0", "--domains", "walker",
+        "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
+        "--cic-knn-k", "3", "--cic-kwargs", json.dumps({"skill_dim": 4}), "--output", str(output),
+        "--plot", str(tmp_path / "out.png"), "--cache", str(cache), "--no-progress",
+    ]  # fmt: skip
+    main([*argv, "--save-models", str(models)])
+
+    data = json.loads(output.read_text())["walker"]["cic"]
+    assert data["steps"] == [0, 300]
+    for figure in ("entropy", "entropy_finetuning_skill"):
+        assert len(data[figure]) == 2 and all(math.isfinite(value) for (value,) in data[figure])
+        assert data[f"final_{figure}"] == data[figure][-1]
+    # Redrawn skills visit other states than one fixed skill does.
+    assert data["entropy"] != data["entropy_finetuning_skill"]
+    assert "(fine-tuning skill: " in capsys.readouterr().out
+    model = CIC.load(models / "walker_cic_seed0.zip", buffer_size=1)
+    assert model.skill_dim == 4 and model.num_timesteps == 300
+    ((key, run),) = json.loads(cache.read_text()).items()
+    config = run["config"]
+    # CIC's own settings, its class defaults among them, are in its key, and its encoders get the shared sizes.
+    assert {"skill_dim": 4, "skill_update_freq": 50, "temperature": 0.5, "knn_k": 3}.items() <= config["model"].items()
+    assert config["model"]["policy_kwargs"] == {"net_arch": [16, 16], "encoder_net_arch": [16, 16]}
+    assert config["finetuning_skill"] == 0.5
+    assert key == pretraining.run_key("walker", "cic", 0, config)
+
+    # Cached like the other methods' runs: nothing runs again.
+    def fail(*args, **kwargs):
+        raise AssertionError("a cached run was run again")
+
+    monkeypatch.setattr(pretraining, "run_one", fail)
+    main(argv)
+    assert json.loads(output.read_text())["walker"]["cic"] == data
+
+
+def test_the_keys_of_semdice_and_apt_runs_are_those_they_were_cached_under():
+    settings = PretrainingSettings()
+    shared = {"steps": 50_000, "eval_points": 10, "n_states": 10_000, "entropy_k": 12}
+    budget = {"buffer_size": 50_000, "learning_starts": 5000, "train_freq": 2, "gradient_steps": 1}
+    semdice_model = dict(budget)
+    apt_model = {
+        "learning_rate": 3e-4, "buffer_size": 50_000, "batch_size": 256, "learning_starts": 5000, "train_freq": 2,
+        "gradient_steps": 1, "gamma": 0.99, "knn_k": 12, "policy_kwargs": {"net_arch": [256, 256]},
+    }  # fmt: skip
+    semdice_config = {**shared, "model": semdice_model, "class_defaults": semdice_defaults(semdice_model)}
+    assert pretraining.run_config(settings, "semdice") == semdice_config
+    assert pretraining.run_config(settings, "apt") == {**shared, "model": apt_model}
+    plan = {run.method: run.key for run in pretraining.plan_runs(settings, ["walker"], ["semdice", "apt"], [0])}
+    assert plan["semdice"] == pretraining.run_key("walker", "semdice", 0, semdice_config)
+    assert plan["apt"] == "walker/apt/seed0/7f4bf44a7dfd"

@@ -12,7 +12,7 @@ Baselines for reward-free pre-training, run in the same harness as SEMDICE (docs
 """
 
 from sb3_semdice.baselines.apt import APT, APTReplayBuffer
-from sb3_semdice.baselines.cic import CIC, CICEncoders, CICPolicy, CICReplayBuffer, sac_from_cic
+from sb3_semdice.baselines.cic import CIC, CICEncoders, CICPolicy, CICReplayBuffer, sac_from_cic, sac_policy_from_cic
 from sb3_semdice.baselines.random_policy import RandomPolicy
 
 __all__ = [
@@ -24,4 +24,5 @@ __all__ = [
     "CICReplayBuffer",
     "RandomPolicy",
     "sac_from_cic",
+    "sac_policy_from_cic",
 ]

@@ -598,6 +598,29 @@ def sac_from_cic(cic: CIC, env: GymEnv | str, skill: float | np.ndarray = FINETU
     return model
 
 
+def sac_policy_from_cic(cic: CIC, skill: float | np.ndarray = FINETUNING_SKILL) -> SACPolicy:
+    """
+    A plain SB3 ``SACPolicy`` on the environment's observations whose actor is CIC's actor with one skill fixed, as
+    :func:`sac_from_cic` folds it; its critic is fresh. This is the actor the fine-tuning hand-off
+    (:func:`sb3_semdice.finetune.make_finetune_model`) copies from a CIC model.
+
+    :param cic: The pre-trained model.
+    :param skill: The skill to fix: one float for every dimension, or an array of shape [skill_dim].
+    :return: The policy, on the CPU.
+    :raises ValueError: for a skill of another shape or not finite, or an actor the skill cannot be folded into
+    """
+    fixed_skill = _fixed_skill(skill, cic.skill_dim)
+    policy = SACPolicy(
+        cic.observation_space,
+        cast(spaces.Box, cic.action_space),
+        cic.lr_schedule,
+        use_sde=cic.use_sde,
+        **_foldable_actor_settings(cic.policy),
+    )
+    policy.actor.load_state_dict(_actor_state_under_skill(cic.actor, fixed_skill))
+    return policy
+
+
 def _fixed_skill(skill: float | np.ndarray, skill_dim: int) -> np.ndarray:
     """:return: ``skill`` as an array of shape [skill_dim], a float repeated in every dimension"""
     fixed = np.asarray(skill, dtype=np.float32)

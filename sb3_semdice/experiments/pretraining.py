@@ -1,11 +1,15 @@
 """
-Reward-free pre-training on URLB: SEMDICE vs APT (SAC on a particle-based intrinsic reward) vs the uniform random
-policy, measured by the state entropy of the policy along the way.
+Reward-free pre-training on URLB: SEMDICE vs APT (SAC on a particle-based intrinsic reward) vs CIC (a skill-conditioned
+SAC on APT's reward in a learned embedding) vs the uniform random policy, measured by the state entropy of the policy
+along the way.
 
 The evaluation protocol is :func:`sb3_semdice.evaluation.state_entropy`'s: the stochastic policy, ``n_states`` states
 of complete episodes whatever the domain's episode length, a k-NN estimate in the fixed per-domain units. It runs at
 step 0 and after every 1/``eval_points`` of the budget; the random policy does not change, so it is measured once per
-seed and its curve is flat.
+seed and its curve is flat. CIC is measured twice at each evaluation, both times through
+:class:`~sb3_semdice.evaluation.SkillPolicy`: as it behaves in pre-training, its skills redrawn at every episode start
+and every ``skill_update_freq`` steps (``entropy``, its curve), and with the fixed skill that fine-tuning starts from
+(``entropy_finetuning_skill``).
 
 Each run (domain, method, seed) is a task of :mod:`sb3_semdice.experiments.grid`, cached under a key made of its
 configuration (:func:`run_key`), so that a cached run is found again as long as nothing it depends on changed.
@@ -28,19 +32,25 @@ import numpy as np
 from tqdm import tqdm
 
 from sb3_semdice import SEMDICE
-from sb3_semdice.baselines import APT
+from sb3_semdice.baselines import APT, CIC
+from sb3_semdice.baselines.cic import FINETUNING_SKILL
 from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
-from sb3_semdice.evaluation import state_entropy
+from sb3_semdice.evaluation import SkillPolicy, state_entropy
 from sb3_semdice.experiments.callbacks import TrainStats
-from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
+from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, class_defaults, semdice_defaults
 from sb3_semdice.experiments.grid import GridRun, PermanentRunError, load_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
-METHODS = ("semdice", "apt", "random")
+METHODS = ("semdice", "apt", "cic", "random")
+# The methods of the main benchmark, whose runs the command makes unless told others.
+DEFAULT_METHODS = ("semdice", "apt", "random")
+ALGORITHMS: dict[str, type[SEMDICE] | type[APT] | type[CIC]] = {"semdice": SEMDICE, "apt": APT, "cic": CIC}
+# The entropy curves a run measures: every method's, and CIC's with its fine-tuning skill beside it.
+ENTROPY_FIGURES = ("entropy", "entropy_finetuning_skill")
 # What a run measured, which a run made again for its model must reproduce; its timings may differ.
-FIGURES = ("steps", "entropy", "diagnostics")
+FIGURES = ("steps", *ENTROPY_FIGURES, "diagnostics")
 # Seeds of one (domain, method) in the order they ran: [(seed, run's cached result)].
 SeededRuns = dict[tuple[str, str], list[tuple[int, dict[str, Any]]]]
 
@@ -49,8 +59,9 @@ SeededRuns = dict[tuple[str, str], list[tuple[int, dict[str, Any]]]]
 class PretrainingSettings:
     """
     What every run of the benchmark depends on. Every learning method gets the same network sizes, batch size,
-    learning rate, warm-up, update frequency and env-step budget: APT's settings are given explicitly, SEMDICE's are
-    its class defaults, unless ``semdice_kwargs`` replaces them (:func:`unmatched_settings` compares the two).
+    learning rate, warm-up, update frequency and env-step budget: APT's and CIC's settings are given explicitly (CIC's
+    encoders get the same hidden sizes), SEMDICE's are its class defaults, unless ``semdice_kwargs`` replaces them
+    (:func:`unmatched_settings` compares them).
 
     :param steps: env-step budget of each run
     :param eval_points: evaluations after step 0, every ``steps / eval_points`` steps
@@ -59,12 +70,14 @@ class PretrainingSettings:
     :param learning_starts: uniform random warm-up steps
     :param train_freq: env steps per gradient update
     :param semdice_kwargs: SEMDICE keywords that replace its class defaults
-    :param net_arch: APT's hidden sizes
-    :param batch_size: APT's batch size
-    :param learning_rate: APT's learning rate
-    :param gamma: APT's discount
+    :param net_arch: APT's and CIC's hidden sizes
+    :param batch_size: APT's and CIC's batch size
+    :param learning_rate: APT's and CIC's learning rate
+    :param gamma: APT's and CIC's discount
     :param apt_knn_k: APT's k nearest neighbours
     :param apt_kwargs: further APT / SAC keywords
+    :param cic_knn_k: CIC's k nearest neighbours
+    :param cic_kwargs: further CIC / SAC keywords (``skill_dim``, ``temperature``, ...)
     :param device: torch device of the models
     :param save_models: folder for each trained model (:func:`model_path`), or ``None``
     """
@@ -82,6 +95,8 @@ class PretrainingSettings:
     gamma: float = 0.99
     apt_knn_k: int = 12
     apt_kwargs: dict[str, Any] = field(default_factory=dict)
+    cic_knn_k: int = 16
+    cic_kwargs: dict[str, Any] = field(default_factory=dict)
     device: str = "cpu"
     save_models: Path | None = None
 
@@ -146,6 +161,15 @@ def method_config(settings: PretrainingSettings, method: str) -> dict[str, Any]:
         # Only the budget: everything else is SEMDICE's class defaults, or what semdice_kwargs replaces.
         budget = ("buffer_size", "learning_starts", "train_freq", "gradient_steps")
         return {**{key: common[key] for key in budget}, **settings.semdice_kwargs}
+    if method == "cic":
+        # CIC's own settings, its class defaults among them, are explicit: they are part of its runs' keys.
+        return {
+            **common,
+            **class_defaults(CIC),
+            "knn_k": settings.cic_knn_k,
+            "policy_kwargs": {"net_arch": settings.net_arch, "encoder_net_arch": settings.net_arch},
+            **settings.cic_kwargs,
+        }
     return {
         **common,
         "knn_k": settings.apt_knn_k,
@@ -162,6 +186,8 @@ def run_config(settings: PretrainingSettings, method: str) -> dict[str, Any]:
     config = {**shared_config(settings), "model": method_config(settings, method)}
     if method == "semdice":
         config["class_defaults"] = semdice_defaults(config["model"])
+    if method == "cic":
+        config["finetuning_skill"] = FINETUNING_SKILL
     return config
 
 
@@ -192,8 +218,8 @@ def run_one(
     :param cached: the run's cached result, when it runs again only to make the model that ``settings.save_models``
         lacks: the model is saved only if the run's figures come out the same (:func:`check_same_figures`), and the
         cached result is returned as it was
-    :return: the evaluation steps, the entropy at each, the seconds spent learning and evaluating, the env steps/s
-        while learning and the means of the training diagnostics between evaluations
+    :return: the evaluation steps, the entropy at each (:func:`measure_entropy`), the seconds spent learning and
+        evaluating, the env steps/s while learning and the means of the training diagnostics between evaluations
     """
     env_id = urlb_env_id(domain, "pretrain")
     eval_seed = EVAL_SEED_OFFSET + seed
@@ -209,13 +235,13 @@ def run_one(
         progress.update(settings.steps)
         return {"config": config, "steps": steps, "entropy": [entropy] * len(steps), "eval_seconds": eval_seconds}
 
-    algo = SEMDICE if method == "semdice" else APT
     env = gym.make(env_id)
     eval_env = gym.make(env_id)
     # A copy: SB3 writes into the policy_kwargs it is given (use_sde), which would change the recorded config.
-    model = algo("MlpPolicy", env, seed=seed, device=settings.device, **copy.deepcopy(config["model"]))
+    model = ALGORITHMS[method]("MlpPolicy", env, seed=seed, device=settings.device, **copy.deepcopy(config["model"]))
     train_stats = TrainStats()
-    entropies, history = [], []
+    entropies: dict[str, list[float]] = {}
+    history = []
     try:
         for i, step in enumerate(steps):
             if i > 0:
@@ -231,13 +257,14 @@ def run_one(
                 progress.update(chunk)
                 history.append({"step": step, **train_stats.pop()})
             start = time.perf_counter()
-            entropies.append(state_entropy(model, eval_env, **measure))
+            for figure, value in measure_entropy(model, eval_env, measure).items():
+                entropies.setdefault(figure, []).append(value)
             eval_seconds += time.perf_counter() - start
-            progress.set_postfix_str(f"{domain}/{method}/seed{seed} step {step}: H={entropies[-1]:.2f}")
+            progress.set_postfix_str(f"{domain}/{method}/seed{seed} step {step}: H={entropies['entropy'][-1]:.2f}")
         result = {
             "config": config,
             "steps": steps,
-            "entropy": entropies,
+            **entropies,
             "train_seconds": train_seconds,
             "eval_seconds": eval_seconds,
             "steps_per_second": settings.steps / train_seconds,
@@ -254,9 +281,23 @@ def run_one(
     return result if cached is None else cached
 
 
+def measure_entropy(model: SEMDICE | APT | CIC, env: gym.Env, measure: dict[str, Any]) -> dict[str, float]:
+    """
+    :param measure: :func:`~sb3_semdice.evaluation.state_entropy`'s settings
+    :return: the model's state entropy now, ``entropy``; for CIC as it behaves in pre-training, its skills redrawn,
+        and beside it ``entropy_finetuning_skill``, under the skill that fine-tuning fixes
+    """
+    if not isinstance(model, CIC):
+        return {"entropy": state_entropy(model, env, **measure)}
+    return {
+        "entropy": state_entropy(SkillPolicy(model), env, **measure),
+        "entropy_finetuning_skill": state_entropy(SkillPolicy(model, skill=FINETUNING_SKILL), env, **measure),
+    }
+
+
 def check_same_figures(name: str, cached: dict[str, Any], result: dict[str, Any]) -> None:
     """
-    Refuse a run made again for its model whose figures (``FIGURES``: its entropy curve and training diagnostics,
+    Refuse a run made again for its model whose figures (``FIGURES``: its entropy curves and training diagnostics,
     not its timings) differ from its cached result's: its model is not the one those figures were measured on.
 
     :param name: the run, as the message names it
@@ -265,10 +306,10 @@ def check_same_figures(name: str, cached: dict[str, Any], result: dict[str, Any]
     # Through JSON, as the cached result went: its tuples are lists, its floats the same floats.
     made = json.loads(json.dumps(result))
     for figure in FIGURES:
-        if cached.get(figure) != made[figure]:
+        if cached.get(figure) != made.get(figure):
             raise PermanentRunError(
                 f"{name} was run again to make its model, and its {figure!r} came out different from the cached "
-                f"result's (cached {cached.get(figure)!r}, now {made[figure]!r}; another machine or library "
+                f"result's (cached {cached.get(figure)!r}, now {made.get(figure)!r}; another machine or library "
                 "version?). Its model was not saved and its cached result is kept: run with rerun (--rerun) to "
                 "replace the cached results with new runs and their models."
             )
@@ -342,17 +383,21 @@ def grid_runs(plan: list[PlannedRun], settings: PretrainingSettings, cache: Path
 
 
 def aggregate(runs: SeededRuns) -> dict[str, Any]:
-    """:return: {domain: {method: {steps, entropy[step][seed], final_entropy[seed], seeds, steps_per_second}}}"""
+    """
+    :return: {domain: {method: {steps, entropy[step][seed], final_entropy[seed], seeds, steps_per_second}}}, and
+        for CIC ``entropy_finetuning_skill`` and ``final_entropy_finetuning_skill`` alike
+    """
     result: dict[str, Any] = {}
     for (domain, method), seeded in runs.items():
-        curves = np.array([run["entropy"] for _, run in seeded])  # [seed, step]
-        result.setdefault(domain, {})[method] = {
-            "steps": seeded[0][1]["steps"],
-            "entropy": curves.T.tolist(),
-            "final_entropy": curves[:, -1].tolist(),
-            "seeds": [seed for seed, _ in seeded],
-            "steps_per_second": [run.get("steps_per_second") for _, run in seeded],
-        }
+        data: dict[str, Any] = {"steps": seeded[0][1]["steps"]}
+        for figure in ENTROPY_FIGURES:
+            if figure in seeded[0][1]:
+                curves = np.array([run[figure] for _, run in seeded])  # [seed, step]
+                data[figure] = curves.T.tolist()
+                data[f"final_{figure}"] = curves[:, -1].tolist()
+        data["seeds"] = [seed for seed, _ in seeded]
+        data["steps_per_second"] = [run.get("steps_per_second") for _, run in seeded]
+        result.setdefault(domain, {})[method] = data
     return result
 
 
@@ -391,8 +436,8 @@ def add_steps_to_reach_apt(result: dict[str, Any], domains: list[str]) -> None:
 
 def markdown_table(result: dict[str, Any], domains: list[str], methods: list[str]) -> str:
     """
-    :return: the final entropy of each method on each domain (mean ± std over seeds), and the steps each needs to
-        reach APT's final entropy where every domain ran APT
+    :return: the final entropy of each method on each domain (mean ± std over seeds; CIC's with its fine-tuning
+        skill beside it), and the steps each needs to reach APT's final entropy where every domain ran APT
     """
     with_apt = all("apt" in result[domain] for domain in domains)
     header = " | ".join(methods) + (" | steps to reach APT's final: " + " / ".join(methods) if with_apt else "")
@@ -400,8 +445,11 @@ def markdown_table(result: dict[str, Any], domains: list[str], methods: list[str
     for domain in domains:
         cells = []
         for method in methods:
-            final = np.array(result[domain][method]["final_entropy"])
-            cells.append(f"{final.mean():.2f} ± {final.std():.2f}")
+            data = result[domain][method]
+            cell = _mean_and_std(data["final_entropy"])
+            if "final_entropy_finetuning_skill" in data:
+                cell += f" (fine-tuning skill: {_mean_and_std(data['final_entropy_finetuning_skill'])})"
+            cells.append(cell)
         if with_apt:
             reach = [result[domain][method]["steps_to_apt_final"] for method in methods]
             cells.append(" / ".join("never" if steps is None else f"{steps:,}" for steps in reach))
@@ -409,17 +457,32 @@ def markdown_table(result: dict[str, Any], domains: list[str], methods: list[str
     return "\n".join(lines)
 
 
+def _plot_curve(ax: Any, steps: list[int], entropy: list[list[float]], label: str, **style: Any) -> str:
+    """Draw one entropy curve (``entropy[step][seed]``), mean ± std over seeds; :return: its colour"""
+    values = np.array(entropy)
+    mean, std = values.mean(axis=1), values.std(axis=1)
+    (line,) = ax.plot(steps, mean, marker="o", markersize=3, label=f"{label} (n={values.shape[1]})", **style)
+    ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
+    return line.get_color()
+
+
+def _mean_and_std(values: list[float]) -> str:
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}"
+
+
 def plot_entropy_curves(result: dict[str, Any], domains: list[str], path: Path) -> None:
-    """Draw the entropy curves to ``path``: mean ± std over seeds, one panel per domain."""
+    """
+    Draw the entropy curves to ``path``: mean ± std over seeds, one panel per domain; CIC's with its fine-tuning skill
+    dashed, in the colour of its own.
+    """
     plt = pyplot()
     fig, axes = plt.subplots(1, len(domains), figsize=(5.5 * len(domains), 4), squeeze=False)
     for ax, domain in zip(axes[0], domains, strict=True):
         for method, data in result[domain].items():
-            steps = np.array(data["steps"])
-            values = np.array(data["entropy"])  # [step, seed]
-            mean, std = values.mean(axis=1), values.std(axis=1)
-            ax.plot(steps, mean, marker="o", markersize=3, label=f"{method} (n={values.shape[1]})")
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            color = _plot_curve(ax, data["steps"], data["entropy"], method)
+            if "entropy_finetuning_skill" in data:
+                label = f"{method}, fine-tuning skill"
+                _plot_curve(ax, data["steps"], data["entropy_finetuning_skill"], label, color=color, linestyle="--")
         ax.set_title(f"{domain} ({urlb_env_id(domain, 'pretrain')})")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("state entropy of the policy (nats, scaled units)")

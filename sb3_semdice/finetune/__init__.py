@@ -12,7 +12,14 @@ from sb3_semdice.finetune.cli import add_warm_start_arguments, main, parse_args,
 from sb3_semdice.finetune.expansion import ExpansionSAC
 from sb3_semdice.finetune.handoff import finetune_kwargs, init_from_semdice, make_finetune_model
 from sb3_semdice.finetune.hyperparams import algorithm_kwargs, hyperparams_folder, read_hyperparams
-from sb3_semdice.finetune.pretrained import ALGOS, check_pretrained, load_semdice, resolve_algo
+from sb3_semdice.finetune.pretrained import (
+    ALGOS,
+    PretrainedActor,
+    check_pretrained,
+    load_pretrained,
+    load_semdice,
+    resolve_algo,
+)
 from sb3_semdice.finetune.warm_start import (
     ANCHORS,
     WARM_START_CLASSES,
@@ -28,6 +35,7 @@ __all__ = [
     "ANCHORS",
     "WARM_START_CLASSES",
     "ExpansionSAC",
+    "PretrainedActor",
     "WarmStart",
     "WarmStartDDPG",
     "WarmStartSAC",
@@ -38,6 +46,7 @@ __all__ = [
     "finetune_kwargs",
     "hyperparams_folder",
     "init_from_semdice",
+    "load_pretrained",
     "load_semdice",
     "main",
     "make_finetune_model",

@@ -1,7 +1,7 @@
 """
-``python -m sb3_semdice.finetune``: fine-tune SAC/TD3/DDPG on a downstream task from a pre-trained SEMDICE model,
-with the settings of sb3-semdice's hyperparameter files, and the hand-off's flags (the warm start's and
-``--expansion``, which ``semdice-zoo train`` takes too).
+``python -m sb3_semdice.finetune``: fine-tune SAC/TD3/DDPG on a downstream task from a pre-trained SEMDICE model
+(or an APT or CIC one), with the settings of sb3-semdice's hyperparameter files, and the hand-off's flags (the warm
+start's and ``--expansion``, which ``semdice-zoo train`` takes too).
 
 Usage::
 
@@ -37,7 +37,7 @@ from sb3_semdice.finetune.hyperparams import (
     parse_settings,
     read_hyperparams,
 )
-from sb3_semdice.finetune.pretrained import ALGOS, load_semdice
+from sb3_semdice.finetune.pretrained import ALGOS, load_pretrained
 from sb3_semdice.finetune.warm_start import ANCHORS, WarmStart
 
 # What the CLI prints of the model it built: every setting a fine-tuning run depends on, when the algorithm has it.
@@ -170,11 +170,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """:return: the command line's arguments"""
     parser = argparse.ArgumentParser(
         prog="python -m sb3_semdice.finetune",
-        description="Fine-tune SAC/TD3 on a downstream task from a pre-trained SEMDICE model. The algorithm's "
+        description="Fine-tune SAC/TD3 on a downstream task from a pre-trained SEMDICE (or APT, CIC) model. "
+        "The algorithm's "
         "settings come from sb3-semdice's hyperparams/<algo>.yml (or -conf), then --hyperparams; the architecture "
         "from the pre-trained model.",
     )
-    parser.add_argument("--pretrained", required=True, help="zip of the pre-trained SEMDICE model (SEMDICE.save)")
+    parser.add_argument(
+        "--pretrained",
+        required=True,
+        help="zip of the pre-trained model that SEMDICE.save wrote, or APT's or CIC's (CIC's actor fine-tunes with "
+        "the skill 0.5 in every dimension)",
+    )
     parser.add_argument("--algo", default="sac", choices=sorted(ALGOS), help="algorithm to fine-tune with")
     parser.add_argument(
         "--env",
@@ -259,7 +265,7 @@ def check_env_id(env_id: str) -> None:
 def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     """:return: the model (settings printed), the evaluation env and the number of fine-tuning steps"""
     warm_start = warm_start_from_args(args)
-    pretrained = load_semdice(args.pretrained)
+    pretrained = load_pretrained(args.pretrained)
     hyperparams, source = read_hyperparams(args.algo, args.env, args.conf_file)
     hyperparams.update(args.hyperparams)
     if args.action_noise is not None:

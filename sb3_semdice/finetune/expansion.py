@@ -13,7 +13,6 @@ can tell.
 
 from __future__ import annotations
 
-import os
 from typing import Any, ClassVar
 
 import torch as th
@@ -25,8 +24,7 @@ from stable_baselines3.sac.policies import MultiInputPolicy, SACPolicy
 
 from sb3_semdice.common.files import AtomicSave
 from sb3_semdice.common.validation import is_real
-from sb3_semdice.finetune.pretrained import load_semdice
-from sb3_semdice.semdice import SEMDICE
+from sb3_semdice.finetune.pretrained import Pretrained, load_pretrained
 
 # A softmax of the two values' difference relative to their size: Q of dm-control tasks runs up to ~100, so a fixed
 # temperature on raw values would be greedy on one task and uniform on another.
@@ -138,8 +136,9 @@ class ExpansionSAC(AtomicSave, SAC):
 
     :param policy: ``"MlpPolicy"`` or ``"MultiInputPolicy"`` (or an :class:`ExpansionPolicy` subclass).
     :param env: The downstream environment.
-    :param pretrained: The SEMDICE model (or its zip) whose actor becomes the prior; ``None`` leaves the prior at
-        its initialisation (for loading).
+    :param pretrained: The SEMDICE model (or its zip) whose actor becomes the prior, or an APT or CIC one, or the
+        actor read from one (:func:`~sb3_semdice.finetune.pretrained.load_pretrained`: CIC's with its skill fixed);
+        ``None`` leaves the prior at its initialisation (for loading).
     :param learner: ``"fresh"`` (SAC's own initialisation, the default) or ``"prior"`` (a copy of the prior, which
         then learns).
     :param policy_warmup: Collect SAC's warm-up steps (``learning_starts``, no updates) with the arbitrated policy
@@ -157,7 +156,7 @@ class ExpansionSAC(AtomicSave, SAC):
         self,
         policy: str | type[ExpansionPolicy],
         env: GymEnv | str,
-        pretrained: SEMDICE | str | os.PathLike | None = None,
+        pretrained: Pretrained | None = None,
         learner: str = "fresh",
         policy_warmup: bool = True,
         **kwargs: Any,
@@ -172,21 +171,21 @@ class ExpansionSAC(AtomicSave, SAC):
         if pretrained is not None:
             self.set_prior(pretrained)
 
-    def set_prior(self, pretrained: SEMDICE | str | os.PathLike) -> None:
+    def set_prior(self, pretrained: Pretrained) -> None:
         """
         Make ``pretrained``'s actor the prior (and, with ``learner="prior"``, the learner's start).
 
-        :param pretrained: The SEMDICE model or its zip; its actor must have this model's architecture (build the
-            model with :func:`sb3_semdice.finetune.finetune_kwargs` of it).
+        :param pretrained: The SEMDICE, APT or CIC model, its zip, or its actor; the actor must have this model's
+            architecture (build the model with :func:`sb3_semdice.finetune.finetune_kwargs` of it).
         """
-        semdice = load_semdice(pretrained)
-        state = semdice.actor.state_dict()
+        source = load_pretrained(pretrained)
+        state = source.actor.state_dict()
         try:
             self.policy.prior.load_state_dict(state)
         except RuntimeError as error:
             raise ValueError(
                 "The pre-trained actor does not fit this model's actor: build the model with the networks of the "
-                f"SEMDICE model (sb3_semdice.finetune.finetune_kwargs). {error}"
+                f"{source.method} model (sb3_semdice.finetune.finetune_kwargs). {error}"
             ) from None
         if self.learner == "prior":
             self.actor.load_state_dict(state)

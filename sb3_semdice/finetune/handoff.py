@@ -1,15 +1,18 @@
 """
-The hand-off of a pre-trained SEMDICE actor to an ordinary SB3 ``SAC`` or ``TD3``.
+The hand-off of a pre-trained SEMDICE actor to an ordinary SB3 ``SAC`` or ``TD3``; the actors of the APT and CIC
+baselines go over the same way.
 
 SEMDICE's actor is SB3's own SAC ``Actor``, so the hand-off to SAC is an exact weight copy. TD3's
 deterministic actor is one MLP ending in tanh; it receives SEMDICE's mean path (latent network and
 mean head), so that its actions equal SEMDICE's deterministic actions tanh(mu(s)). ``DDPG`` is a
-``TD3`` in SB3 and is handed off the same way (URLB fine-tunes with DDPG).
+``TD3`` in SB3 and is handed off the same way (URLB fine-tunes with DDPG). APT's actor is a SAC actor too. CIC's sees
+the skill beside the observation: one skill is fixed and folded into its first layer
+(:func:`~sb3_semdice.baselines.cic.sac_policy_from_cic`), which leaves a SAC actor on the task's observations.
+:func:`~sb3_semdice.finetune.pretrained.load_pretrained` reads the actor from any of the three.
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any, cast
 
 import gymnasium as gym
@@ -25,26 +28,26 @@ from torch import nn
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids that make_finetune_model and the CLI take)
 from sb3_semdice.common.buffers import DictDICEReplayBuffer
 from sb3_semdice.finetune.expansion import ExpansionSAC
-from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
+from sb3_semdice.finetune.pretrained import Pretrained, PretrainedActor, load_pretrained, resolve_algo
 from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
-from sb3_semdice.semdice import SEMDICE
 
 # Settings that the algorithm, not the policy, passes on: they are fixed by an algorithm argument.
 _ALGORITHM_ARGUMENTS = ("use_sde",)
 
 
-def finetune_kwargs(algo: str | type[SAC] | type[TD3], pretrained: SEMDICE | str | os.PathLike) -> dict[str, Any]:
+def finetune_kwargs(algo: str | type[SAC] | type[TD3], pretrained: Pretrained) -> dict[str, Any]:
     """
-    The constructor arguments that give a SAC/TD3 model the networks of a SEMDICE model,
+    The constructor arguments that give a SAC/TD3 model the networks of a SEMDICE (or APT, CIC) model,
     so that :func:`init_from_semdice` can copy them.
 
     :param algo: the algorithm to build (``"sac"``, ``"td3"``, ``"ddpg"`` or the class)
-    :param pretrained: a SEMDICE instance or the path of its zip
+    :param pretrained: a SEMDICE, APT or CIC model, the path of its zip, or its actor
+        (:func:`~sb3_semdice.finetune.pretrained.load_pretrained`)
     :return: ``policy``, ``policy_kwargs``, ``use_sde`` for SAC, and for Dict observations ``replay_buffer_class``
     """
     algo_class = resolve_algo(algo)
-    semdice = load_semdice(pretrained)
-    policy = semdice.policy
+    source = load_pretrained(pretrained)
+    policy = source.policy
     policy_kwargs: dict[str, Any] = {
         "net_arch": policy.net_arch,
         "activation_fn": policy.activation_fn,
@@ -53,32 +56,36 @@ def finetune_kwargs(algo: str | type[SAC] | type[TD3], pretrained: SEMDICE | str
         "normalize_images": policy.normalize_images,
     }
     kwargs: dict[str, Any] = {"policy": "MlpPolicy", "policy_kwargs": policy_kwargs}
-    if isinstance(semdice.observation_space, spaces.Dict):
+    if isinstance(source.observation_space, spaces.Dict):
         # SB3's DictReplayBuffer indexes every entry as [batch, env, :], which fails on scalar entries
         # such as dm-control walker's height; SEMDICE's Dict buffer gathers entries of any shape.
         kwargs.update(policy="MultiInputPolicy", replay_buffer_class=DictDICEReplayBuffer)
     if issubclass(algo_class, SAC):
         policy_kwargs.update({key: policy.actor_kwargs[key] for key in ("log_std_init", "use_expln", "clip_mean")})
-        kwargs["use_sde"] = semdice.use_sde
+        kwargs["use_sde"] = source.use_sde
     return kwargs
 
 
 def make_finetune_model(
     algo: str | type[SAC] | type[TD3],
     env: GymEnv | str,
-    pretrained: SEMDICE | str | os.PathLike,
+    pretrained: Pretrained,
     copy_critic: bool = False,
     warm_start: WarmStart | bool | None = True,
     expansion: bool | dict[str, Any] | None = None,
+    skill: float | np.ndarray | None = None,
     **kwargs: Any,
 ) -> SAC | TD3:
     """
     Build a SAC/TD3 model with SEMDICE's architecture (and, for Dict observations, a replay buffer
-    that stores scalar entries), initialise it from SEMDICE, and by default warm-start it.
+    that stores scalar entries), initialise it from SEMDICE, and by default warm-start it. An APT or CIC model is
+    handed off the same way, CIC's actor with one skill fixed (``skill``); the warm start and policy expansion then
+    see that same actor.
 
     :param algo: ``"sac"``, ``"td3"``, ``"ddpg"`` or the class
     :param env: the downstream environment (its spaces must be those SEMDICE was pre-trained on)
-    :param pretrained: a SEMDICE instance or the path of its zip
+    :param pretrained: a SEMDICE, APT or CIC model, the path of its zip, or its actor
+        (:func:`~sb3_semdice.finetune.pretrained.load_pretrained`)
     :param copy_critic: also initialise the Q networks' hidden layers (see :func:`init_from_semdice`)
     :param warm_start: ``True`` for :class:`WarmStart`'s defaults, a :class:`WarmStart`, or ``False`` / ``None``
         for the plain hand-off: the algorithm's own class,
@@ -86,6 +93,8 @@ def make_finetune_model(
     :param expansion: policy expansion instead of the warm start (SAC only, :class:`ExpansionSAC`): ``True`` (or
         ``{}``) for its defaults, or a dict of its settings (``learner``, ``policy_warmup``, ``inverse_temperature``,
         ``normalize_q``); the pre-trained actor is then the frozen prior, not the learner's start
+    :param skill: for a CIC model, the skill fixed in its actor: a float for every dimension or an array of shape
+        [skill_dim]; ``None``: the authors' fine-tuning skill, 0.5 in every dimension
     :param kwargs: further arguments of the algorithm (``learning_rate``, ``seed``, ``device``, ...);
         entries of ``policy_kwargs`` override the architecture read from SEMDICE, and the hand-off
         refuses those that make the networks differ
@@ -98,25 +107,26 @@ def make_finetune_model(
     _check_copy_critic(copy_critic)
     if not isinstance(warm_start, (WarmStart, bool, np.bool_, type(None))):
         raise TypeError(f"warm_start must be a WarmStart, True, False or None, not {warm_start!r}.")
-    semdice = load_semdice(pretrained)
-    _check_env_spaces(env, semdice, algo_class.__name__)
-    matching = finetune_kwargs(algo_class, semdice)
+    source = load_pretrained(pretrained, skill)
+    _check_critic_to_copy(source, copy_critic)
+    _check_env_spaces(env, source, algo_class.__name__)
+    matching = finetune_kwargs(algo_class, source)
     policy_kwargs = {**matching.pop("policy_kwargs"), **kwargs.pop("policy_kwargs", {})}
     kwargs = {**matching, **kwargs, "policy_kwargs": policy_kwargs}
     if expansion is not None and expansion is not False:
-        return _expansion_model(algo_class, env, semdice, expansion, warm_start, copy_critic, kwargs)
+        return _expansion_model(algo_class, env, source, expansion, warm_start, copy_critic, kwargs)
     if not warm_start:
         model = algo_class(env=env, **kwargs)
     else:
         config = WarmStart() if warm_start is True else warm_start
-        model = warm_start_class(algo_class)(env=env, pretrained=semdice, warm_start=config, **kwargs)
-    return init_from_semdice(model, semdice, copy_critic=copy_critic)
+        model = warm_start_class(algo_class)(env=env, pretrained=source, warm_start=config, **kwargs)
+    return init_from_semdice(model, source, copy_critic=copy_critic)
 
 
 def _expansion_model(
     algo_class: type[SAC] | type[TD3],
     env: GymEnv | str,
-    semdice: SEMDICE,
+    source: PretrainedActor,
     expansion: bool | dict[str, Any],
     warm_start: WarmStart | bool | None,
     copy_critic: bool,
@@ -137,14 +147,15 @@ def _expansion_model(
     policy_settings = {key: settings[key] for key in ("inverse_temperature", "normalize_q") if key in settings}
     model_settings = {key: settings[key] for key in ("learner", "policy_warmup") if key in settings}
     kwargs = {**kwargs, "policy_kwargs": {**kwargs["policy_kwargs"], **policy_settings}}
-    return ExpansionSAC(env=env, pretrained=semdice, **model_settings, **kwargs)
+    return ExpansionSAC(env=env, pretrained=source, **model_settings, **kwargs)
 
 
 def init_from_semdice(
-    model: SAC | TD3, pretrained: SEMDICE | str | os.PathLike, copy_critic: bool = False
+    model: SAC | TD3, pretrained: Pretrained, copy_critic: bool = False, skill: float | np.ndarray | None = None
 ) -> SAC | TD3:
     """
-    Initialise a SAC/TD3 model's actor from a pre-trained SEMDICE actor, in place.
+    Initialise a SAC/TD3 model's actor from a pre-trained SEMDICE actor, in place; or from APT's, or CIC's with
+    one skill fixed (``skill``), the same way.
 
     SAC gets SEMDICE's actor exactly (features extractor, latent network, mean and log-std heads);
     TD3's actor and actor target get its mean path. The weights are copied into the model's own
@@ -153,51 +164,56 @@ def init_from_semdice(
 
     :param model: a SAC or TD3 (or DDPG) model with SEMDICE's observation space, action space
         and actor architecture (:func:`make_finetune_model` builds one)
-    :param pretrained: a SEMDICE instance or the path of its zip
+    :param pretrained: a SEMDICE, APT or CIC model, the path of its zip, or its actor
+        (:func:`~sb3_semdice.finetune.pretrained.load_pretrained`)
     :param copy_critic: also copy the hidden layers of SEMDICE's Q networks into the model's
         (URLB's ``init_critic``). Their output layers stay fresh: SEMDICE's Q estimates
         mu(s) + gamma nu(s'), which says nothing of the task's return. The model keeps its own number of
         Q networks (SAC's and TD3's twin minimum guards their bootstrapped targets, which SEMDICE's Q has
         not): its head i gets SEMDICE's head ``i % n_critics``, so one SEMDICE head fills both. The critic
-        target is synced.
+        target is synced. APT's critic is copied the same way; CIC's, which sees the skill, is not.
+    :param skill: for a CIC model, the skill fixed in its actor (see :func:`make_finetune_model`)
     :return: the model
     :raises TypeError: for a ``copy_critic`` that is no bool
-    :raises ValueError: when the spaces or the architectures differ, naming the difference and the fix
+    :raises ValueError: when the spaces or the architectures differ, naming the difference and the fix, or for
+        ``copy_critic`` from CIC
     """
     if not isinstance(model, (SAC, TD3)):
         raise ValueError(f"SEMDICE hands off to SAC or TD3 (or DDPG), not {type(model).__name__}.")
     _check_copy_critic(copy_critic)
-    semdice = load_semdice(pretrained)
-    _check_compatible(model, semdice, copy_critic)
+    source = load_pretrained(pretrained, skill)
+    _check_critic_to_copy(source, copy_critic)
+    _check_compatible(model, source, copy_critic)
     if isinstance(model, SAC):
-        model.actor.load_state_dict(semdice.actor.state_dict())
+        model.actor.load_state_dict(source.actor.state_dict())
     else:
-        _copy_mean_path(model, semdice)
+        _copy_mean_path(model, source)
     _forget_optimizer_state(model.actor.optimizer, model.actor)
     if copy_critic:
-        _copy_critic_hidden_layers(model, semdice)
+        _copy_critic_hidden_layers(model, source)
         _forget_optimizer_state(model.critic.optimizer, model.critic)
     return model
 
 
-def _copy_mean_path(model: TD3, semdice: SEMDICE) -> None:
-    """Copy SEMDICE's latent network and mean head into TD3's actor, which applies tanh to their output as SAC does."""
-    model.actor.features_extractor.load_state_dict(semdice.actor.features_extractor.state_dict())
-    sources = _linear_layers(semdice.actor.latent_pi, semdice.actor.mu)
-    for target, source in zip(_linear_layers(model.actor.mu), sources, strict=True):
-        target.load_state_dict(source.state_dict())
+def _copy_mean_path(model: TD3, source: PretrainedActor) -> None:
+    """Copy the pre-trained latent network and mean head into TD3's actor, which applies tanh to their output as SAC
+    does."""
+    model.actor.features_extractor.load_state_dict(source.actor.features_extractor.state_dict())
+    source_layers = _linear_layers(source.actor.latent_pi, source.actor.mu)
+    for target, layer in zip(_linear_layers(model.actor.mu), source_layers, strict=True):
+        target.load_state_dict(layer.state_dict())
     model.actor_target.load_state_dict(model.actor.state_dict())
 
 
-def _copy_critic_hidden_layers(model: SAC | TD3, semdice: SEMDICE) -> None:
+def _copy_critic_hidden_layers(model: SAC | TD3, source: PretrainedActor) -> None:
     # A features extractor shared with the actor already holds the actor's copy.
     if model.critic.features_extractor is not model.actor.features_extractor:
-        source_extractor = semdice.critic.features_extractor
+        source_extractor = cast(nn.Module, source.critic_features_extractor)
         model.critic.features_extractor.load_state_dict(source_extractor.state_dict())  # type: ignore[union-attr]
-    # SEMDICE's Q head i (cyclically), in the layout of SB3's q_networks[i], with the model's own output layer.
+    # The pre-trained Q head i (cyclically), in the layout of SB3's q_networks[i], with the model's own output layer.
     # SB3 types q_networks as plain modules; each is an nn.Sequential.
     for index, target_q in enumerate(cast(list[nn.Sequential], model.critic.q_networks)):
-        state = semdice.critic.q_network_state_dict(index % semdice.critic.n_critics)
+        state = dict(source.q_networks[index % len(source.q_networks)])
         state.update({f"{len(target_q) - 1}.{key}": value for key, value in target_q[-1].state_dict().items()})
         target_q.load_state_dict(state)
     model.critic_target.load_state_dict(model.critic.state_dict())
@@ -217,7 +233,16 @@ def _check_copy_critic(copy_critic: Any) -> None:
         raise TypeError(f"copy_critic must be True or False, not {copy_critic!r}.")
 
 
-def _check_env_spaces(env: GymEnv | str, semdice: SEMDICE, name: str) -> None:
+def _check_critic_to_copy(source: PretrainedActor, copy_critic: bool) -> None:
+    """Refuse ``copy_critic`` from a model whose critic the hand-off cannot copy: CIC's, which sees the skill."""
+    if copy_critic and not source.q_networks:
+        raise ValueError(
+            f"{source.method}'s critic sees the skill beside the observation, and the hand-off fixes the skill in the "
+            "actor only: pass copy_critic=False."
+        )
+
+
+def _check_env_spaces(env: GymEnv | str, source: PretrainedActor, name: str) -> None:
     """Refuse an environment of another domain before a model is built for it, naming both spaces."""
     if isinstance(env, str):
         # Made for its spaces only: the algorithm makes its own from the id, as SB3 does.
@@ -226,50 +251,53 @@ def _check_env_spaces(env: GymEnv | str, semdice: SEMDICE, name: str) -> None:
         probe.close()
     else:
         observation_space, action_space = env.observation_space, env.action_space
-    problems = _space_problems(semdice, observation_space, action_space, f"the {name} model's environment")
+    problems = _space_problems(source, observation_space, action_space, f"the {name} model's environment")
     if problems:
-        raise ValueError("Cannot fine-tune this SEMDICE model on this environment:\n- " + "\n- ".join(problems))
+        raise ValueError(
+            f"Cannot fine-tune this {source.method} model on this environment:\n- " + "\n- ".join(problems)
+        )
 
 
 def _space_problems(
-    semdice: SEMDICE, observation_space: spaces.Space, action_space: spaces.Space, owner: str
+    source: PretrainedActor, observation_space: spaces.Space, action_space: spaces.Space, owner: str
 ) -> list[str]:
-    """:return: a message for each of the spaces that differs from SEMDICE's, naming both"""
+    """:return: a message for each of the spaces that differs from the pre-trained model's, naming both"""
     return [
-        f"the {kind} spaces differ: SEMDICE was pre-trained with {expected}, {owner} has {got}. "
+        f"the {kind} spaces differ: {source.method} was pre-trained with {expected}, {owner} has {got}. "
         "Fine-tune on a task of the pre-training domain (e.g. urlb/walker-walk-v0 after urlb/walker-pretrain-v0)."
         for kind, expected, got in (
-            ("observation", semdice.observation_space, observation_space),
-            ("action", semdice.action_space, action_space),
+            ("observation", source.observation_space, observation_space),
+            ("action", source.action_space, action_space),
         )
         if expected != got
     ]
 
 
-def _check_compatible(model: SAC | TD3, semdice: SEMDICE, copy_critic: bool) -> None:
+def _check_compatible(model: SAC | TD3, source: PretrainedActor, copy_critic: bool) -> None:
     """Raise one ValueError listing every difference that would make the copy fail or be inexact."""
     # A warm-start class takes its algorithm's arguments: name SB3's algorithm.
     name = next(cls.__name__ for cls in type(model).__mro__ if cls.__module__.startswith("stable_baselines3."))
-    problems = _space_problems(semdice, model.observation_space, model.action_space, f"the {name} model")
-    if isinstance(model, TD3) and semdice.use_sde:
+    method = source.method
+    problems = _space_problems(source, model.observation_space, model.action_space, f"the {name} model")
+    if isinstance(model, TD3) and source.use_sde:
         problems.append(
-            f"SEMDICE's actor uses gSDE, whose clipped mean {name}'s actor cannot represent: "
+            f"{method}'s actor uses gSDE, whose clipped mean {name}'s actor cannot represent: "
             "fine-tune with SAC(use_sde=True)."
         )
     settings = _settings(model.policy, copy_critic)
-    for key, expected in _settings(semdice.policy, copy_critic).items():
+    for key, expected in _settings(source.policy, copy_critic).items():
         got = settings.get(key, expected)
         if got != expected:
-            # net_arch is compared as the layers it builds, but the fix is SEMDICE's own argument.
-            value = describe_setting(semdice.policy.net_arch if key == "net_arch" else expected)
+            # net_arch is compared as the layers it builds, but the fix is the pre-trained model's own argument.
+            value = describe_setting(source.policy.net_arch if key == "net_arch" else expected)
             fix = f"{key}={value}" if key in _ALGORITHM_ARGUMENTS else f"policy_kwargs=dict({key}={value})"
             problems.append(
-                f"{key} differs: SEMDICE's is {describe_setting(expected)}, "
+                f"{key} differs: {method}'s is {describe_setting(expected)}, "
                 f"the {name} model's {describe_setting(got)}. "
-                f"Pass {fix} to {name} (make_finetune_model reads it from the SEMDICE model)."
+                f"Pass {fix} to {name} (make_finetune_model reads it from the {method} model)."
             )
     if problems:
-        raise ValueError("Cannot initialise the model from SEMDICE:\n- " + "\n- ".join(problems))
+        raise ValueError(f"Cannot initialise the model from {method}:\n- " + "\n- ".join(problems))
 
 
 def _settings(policy: SACPolicy | TD3Policy, copy_critic: bool) -> dict[str, Any]:

@@ -5,7 +5,6 @@ The warm start of a SAC/TD3 model fine-tuned from SEMDICE: :class:`WarmStart` sa
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -21,9 +20,8 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_semdice.common.files import AtomicSave
 from sb3_semdice.common.validation import is_int, is_real
-from sb3_semdice.finetune.pretrained import load_semdice, resolve_algo
+from sb3_semdice.finetune.pretrained import Pretrained, PretrainedActor, load_pretrained, resolve_algo
 from sb3_semdice.finetune.trial import TrialMixin
-from sb3_semdice.semdice import SEMDICE
 
 ANCHORS = ("mean", "kl")
 # Replay states on which the pre-trained actor's entropy / std is measured when the updates start.
@@ -141,7 +139,7 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
     def __init__(
         self,
         *args: Any,
-        pretrained: SEMDICE | str | os.PathLike | None = None,
+        pretrained: Pretrained | None = None,
         warm_start: WarmStart | None = None,
         **kwargs: Any,
     ) -> None:
@@ -158,7 +156,7 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
         self.kept_pretrained: bool | None = None
         super().__init__(*args, **kwargs)  # type: ignore[call-arg]
         self.pretrained_actor = (
-            None if pretrained is None else _frozen_actor_copy(load_semdice(pretrained), self.device)
+            None if pretrained is None else _frozen_actor_copy(load_pretrained(pretrained), self.device)
         )
         if warm_start is not None:
             self._check_warm_start(warm_start)
@@ -172,7 +170,7 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
         if self.pretrained_actor is None and needs_pretrained:
             raise ValueError(
                 f"WarmStart {' and '.join(needs_pretrained)} need the pre-trained model: "
-                "pass pretrained=<SEMDICE model or zip>, or WarmStart(anchor=None, match_exploration=False, "
+                "pass pretrained=<SEMDICE, APT or CIC model or zip>, or WarmStart(anchor=None, match_exploration=False, "
                 "trial_starts=0)."
             )
 
@@ -279,13 +277,13 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
         raise NotImplementedError
 
 
-def _frozen_actor_copy(semdice: SEMDICE, device: th.device) -> Actor:
+def _frozen_actor_copy(source: PretrainedActor, device: th.device) -> Actor:
     """
-    :return: a copy of SEMDICE's actor that no optimizer holds (a deep copy fails on its distribution's
-        cached tensors)
+    :return: a copy of the pre-trained actor (CIC's with its skill fixed) that no optimizer holds (a deep copy
+        fails on its distribution's cached tensors)
     """
-    actor = semdice.policy.make_actor()
-    actor.load_state_dict(semdice.actor.state_dict())
+    actor = source.policy.make_actor()
+    actor.load_state_dict(source.actor.state_dict())
     return actor.to(device).requires_grad_(False)
 
 
@@ -299,7 +297,7 @@ class WarmStartSAC(_WarmStartMixin, SAC):
     Nothing of this is saved: load the zip with ``SAC.load``.
 
     :param args: SAC's arguments
-    :param pretrained: the SEMDICE model (or zip) the actor was initialised from (:func:`init_from_semdice`):
+    :param pretrained: the pre-trained model (SEMDICE, APT or CIC, or its zip) the actor was initialised from (:func:`init_from_semdice`):
         the anchor's reference and the exploration to match; a frozen copy of its actor is kept
     :param warm_start: the warm start, or ``None`` for SB3's SAC
     :param kwargs: SAC's keyword arguments
@@ -366,7 +364,7 @@ class WarmStartTD3(_WarmStartMixin, TD3):
     Nothing of this is saved: load the zip with ``TD3.load``.
 
     :param args: TD3's arguments
-    :param pretrained: the SEMDICE model (or zip) the actor was initialised from (:func:`init_from_semdice`):
+    :param pretrained: the pre-trained model (SEMDICE, APT or CIC, or its zip) the actor was initialised from (:func:`init_from_semdice`):
         the anchor's reference and the exploration to match; a frozen copy of its (stochastic) actor is kept
     :param warm_start: the warm start, or ``None`` for SB3's TD3
     :param kwargs: TD3's keyword arguments
