@@ -388,7 +388,7 @@ def test_actor_is_bit_identical_through_the_critic_only_phase(semdice, algo):
 
 
 def test_anchor_weight_and_actor_learning_rate_follow_their_schedules():
-    warm_start = WarmStart(anchor_weight=2.0, anchor_steps=4, actor_lr_ramp_steps=4)
+    warm_start = WarmStart(anchor="mean", anchor_weight=2.0, anchor_steps=4, actor_lr_ramp_steps=4)
     assert [warm_start.anchor_weight_at(update) for update in range(6)] == [2.0, 1.5, 1.0, 0.5, 0.0, 0.0]
     assert [warm_start.actor_lr_scale_at(update) for update in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]
     assert WarmStart(anchor=None).anchor_weight_at(0) == 0.0
@@ -474,7 +474,7 @@ BAD_WARM_STARTS = {
     "fractional ramp": (dict(actor_lr_ramp_steps=1.5), "actor_lr_ramp_steps must be an int >= 0"),
     "negative weight": (dict(anchor_weight=-0.1), "anchor_weight must be a finite number >= 0"),
     "unknown anchor": (dict(anchor="l2"), "anchor must be one of mean, kl or None"),
-    "anchor over no updates": (dict(anchor_steps=0), "anchor_steps must be > 0 with an anchor"),
+    "anchor over no updates": (dict(anchor="mean", anchor_steps=0), "anchor_steps must be > 0 with an anchor"),
     "zero ent_coef": (dict(initial_ent_coef=0.0), "initial_ent_coef must be a finite number > 0"),
 }
 
@@ -487,9 +487,11 @@ def test_bad_warm_start_parameters_are_refused(case):
 
 
 def test_warm_start_needing_the_pretrained_model_is_refused_without_it(semdice):
-    with pytest.raises(ValueError, match="WarmStart anchor and match_exploration need the pre-trained model"):
+    with pytest.raises(ValueError, match="WarmStart match_exploration needs the pre-trained model"):
         WarmStartSAC("MlpPolicy", "Pendulum-v1", warm_start=WarmStart())
-    WarmStartSAC("MlpPolicy", "Pendulum-v1", warm_start=WarmStart(anchor=None, match_exploration=False))
+    with pytest.raises(ValueError, match="WarmStart anchor, match_exploration and trial_starts need the pre-trained"):
+        WarmStartSAC("MlpPolicy", "Pendulum-v1", warm_start=WarmStart(anchor="mean", trial_starts=1))
+    WarmStartSAC("MlpPolicy", "Pendulum-v1", warm_start=WarmStart(match_exploration=False))
     with pytest.raises(ValueError, match="anchor='kl' needs a stochastic actor, not WarmStartTD3's"):
         make_finetune_model("td3", "Pendulum-v1", semdice, warm_start=WarmStart(anchor="kl"))
 

@@ -9,11 +9,12 @@ hyperparameters, seed and budget:
 
 * ``scratch``: SAC from scratch;
 * ``plain``: the plain hand-off (``make_finetune_model(..., warm_start=False)``: SEMDICE's actor, SB3's warm-up);
-* ``warm``: the warm start with ``WarmStart``'s defaults;
+* ``warm``: the warm start with its anchor (``WarmStart``'s defaults until the choice of the default hand-off);
 * ``trial``: the warm start after a trial in which the task's rewards decide between the pre-trained actor and SAC's
   own fresh one (``WarmStart``'s ``trial_starts``);
 * the ablations ``warm-<element>``: the warm start with one element switched off, and ``warm+lr-ramp`` with the
-  (by default off) actor learning-rate ramp switched on.
+  (by default off) actor learning-rate ramp switched on; ``warm-anchor``, the warm start without its anchor, is
+  ``WarmStart``'s defaults and so ``make_finetune_model``'s (``DEFAULT_ARM``).
 
 The main block runs ``arms`` on ``tasks`` x ``seeds``; the ablation block runs ``ablation_arms`` beside ``warm``, their
 reference, on ``ablation_tasks`` x ``ablation_seeds``: one grid of runs. The deterministic policy is evaluated before
@@ -40,14 +41,15 @@ SCRATCH = "scratch"
 # The arms fine-tuned from SEMDICE: the WarmStart fields that differ from its defaults, or None for the plain hand-off.
 HANDOFF_ARMS: dict[str, dict[str, Any] | None] = {
     "plain": None,
-    "warm": {},
+    # The warm start with its anchor, the default before the choice of the default hand-off.
+    "warm": {"anchor": "mean"},
     "warm-policy-warmup": {"policy_warmup": False},
     "warm-critic-warmup": {"critic_warmup_steps": 0},
     "warm-match-exploration": {"match_exploration": False},
     "warm-anchor": {"anchor": None},
     "warm+lr-ramp": {"actor_lr_ramp_steps": 2000},
     # The warm start after a trial in which the task's rewards decide between the pre-trained and a fresh actor.
-    "trial": {"trial_starts": 8, "trial_steps": 125},
+    "trial": {"anchor": "mean", "trial_starts": 8, "trial_steps": 125},
 }
 # The policy-expansion arms: their ExpansionSAC settings (make_finetune_model's expansion=...).
 EXPANSION_ARMS: dict[str, dict[str, Any]] = {
@@ -57,8 +59,8 @@ EXPANSION_ARMS: dict[str, dict[str, Any]] = {
 ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS)
 WARM = "warm"
 ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
-# The arm that make_finetune_model's defaults build.
-DEFAULT_ARM = WARM
+# The arm that make_finetune_model's defaults build: WarmStart's defaults, chosen by docs/benchmarks/handoff.rst's rule.
+DEFAULT_ARM = "warm-anchor"
 # Episodes per evaluation, each evaluation from the same start states: sized on a tuning seed by
 # scripts/size_eval_episodes.py. Quadruped's returns depend most on the start state (a quarter are upright, and an
 # actor that keeps still collects almost every reward from those), so it gets the most.
@@ -205,7 +207,12 @@ def arm_warm_start(arm: str, base: dict[str, Any] | None = None) -> WarmStart | 
     :return: the arm's warm start; ``None`` for SAC from scratch and the plain hand-off
     """
     overrides = HANDOFF_ARMS.get(arm)
-    return None if overrides is None else WarmStart(**{**(base or {}), **overrides})
+    if overrides is None:
+        return None
+    if arm in ABLATION_ARMS:
+        # An ablation switches one element of the warm arm, its reference, off (or on).
+        overrides = {**HANDOFF_ARMS[WARM], **overrides}
+    return WarmStart(**{**(base or {}), **overrides})
 
 
 def recorded_warm_start(arm: str, base: dict[str, Any] | None = None) -> dict[str, Any] | None:

@@ -35,7 +35,9 @@ class WarmStart:
     instead of replacing the pre-trained actor with what a fresh critic's first noisy gradients say.
     The defaults were chosen on tuning seed 100, apart from the fine-tuning study's reported seeds: the anchor's
     weight and decay by ``scripts/tune_warm_start.py``, which elements are on by the ablation block of
-    ``scripts/finetune_study.py`` (docs/benchmarks/finetune.rst, "How the warm start's defaults were chosen").
+    ``scripts/finetune_study.py`` (docs/benchmarks/finetune.rst, "How the warm start's defaults were chosen"), and
+    the anchor off by the choice of the default hand-off (docs/benchmarks/handoff.rst): on walker it keeps a little
+    more of what pre-training learned, on quadruped it keeps an actor that is wrong for the task.
 
     :param policy_warmup: collect the first ``learning_starts`` env steps (SB3's warm-up, with no updates)
         with the pre-trained policy instead of SB3's uniform random actions: SAC samples its actor,
@@ -51,7 +53,7 @@ class WarmStart:
         of, so it is a setting rather than a measurement; small, as dm-control rewards are at most 1 a step
     :param anchor: a penalty on the actor for moving away from the pre-trained actor on replay states:
         ``"mean"`` (squared distance of the squashed means), ``"kl"`` (SAC only: KL(pre-trained || actor)
-        of the Gaussians, which tanh leaves unchanged) or ``None``
+        of the Gaussians, which tanh leaves unchanged) or ``None`` (the default)
     :param anchor_weight: the penalty's weight at the first actor update after the critic warm-up
     :param anchor_steps: the weight decays linearly to 0 over this many actor updates; by default more than the
         fine-tuning study's 6 000 actor updates, as the pre-trained walker forgot once the weight reached 0
@@ -70,7 +72,7 @@ class WarmStart:
     critic_warmup_steps: int = 1000
     match_exploration: bool = True
     initial_ent_coef: float = 0.01
-    anchor: str | None = "mean"
+    anchor: str | None = None
     anchor_weight: float = 5.0
     anchor_steps: int = 20_000
     actor_lr_ramp_steps: int = 0
@@ -168,10 +170,14 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
             name for name in ("anchor", "match_exploration", "trial_starts") if getattr(warm_start, name)
         ]
         if self.pretrained_actor is None and needs_pretrained:
+            names = " and ".join(
+                [", ".join(needs_pretrained[:-1]), needs_pretrained[-1]] if needs_pretrained[:-1] else needs_pretrained
+            )
+            verb = "needs" if len(needs_pretrained) == 1 else "need"
             raise ValueError(
-                f"WarmStart {' and '.join(needs_pretrained)} need the pre-trained model: "
-                "pass pretrained=<SEMDICE, APT or CIC model or zip>, or WarmStart(anchor=None, match_exploration=False, "
-                "trial_starts=0)."
+                f"WarmStart {names} {verb} the pre-trained model: "
+                "pass pretrained=<SEMDICE, APT or CIC model or zip>, or "
+                "WarmStart(anchor=None, match_exploration=False, trial_starts=0)."
             )
 
     def _excluded_save_params(self) -> list[str]:
@@ -297,7 +303,8 @@ class WarmStartSAC(_WarmStartMixin, SAC):
     Nothing of this is saved: load the zip with ``SAC.load``.
 
     :param args: SAC's arguments
-    :param pretrained: the pre-trained model (SEMDICE, APT or CIC, or its zip) the actor was initialised from (:func:`init_from_semdice`):
+    :param pretrained: the pre-trained model (SEMDICE, APT or CIC, or its zip) the actor was initialised from
+        (:func:`init_from_semdice`):
         the anchor's reference and the exploration to match; a frozen copy of its actor is kept
     :param warm_start: the warm start, or ``None`` for SB3's SAC
     :param kwargs: SAC's keyword arguments
@@ -364,7 +371,8 @@ class WarmStartTD3(_WarmStartMixin, TD3):
     Nothing of this is saved: load the zip with ``TD3.load``.
 
     :param args: TD3's arguments
-    :param pretrained: the pre-trained model (SEMDICE, APT or CIC, or its zip) the actor was initialised from (:func:`init_from_semdice`):
+    :param pretrained: the pre-trained model (SEMDICE, APT or CIC, or its zip) the actor was initialised from
+        (:func:`init_from_semdice`):
         the anchor's reference and the exploration to match; a frozen copy of its (stochastic) actor is kept
     :param warm_start: the warm start, or ``None`` for SB3's TD3
     :param kwargs: TD3's keyword arguments
