@@ -211,7 +211,7 @@ def arm_warm_start(arm: str, base: dict[str, Any] | None = None) -> WarmStart | 
         return None
     if arm in ABLATION_ARMS:
         # An ablation switches one element of the warm arm, its reference, off (or on).
-        overrides = {**HANDOFF_ARMS[WARM], **overrides}
+        overrides = {**(HANDOFF_ARMS[WARM] or {}), **overrides}
     return WarmStart(**{**(base or {}), **overrides})
 
 
