@@ -43,6 +43,8 @@ FEW = Bootstrap(resamples=200, seed=3)
 
 # URLB's expert returns.
 
+DEFAULT = study.DEFAULT_ARM
+
 
 def test_every_task_has_an_expert_return_and_a_return_is_divided_by_it():
     assert {domain: list(tasks) for domain, tasks in EXPERT_RETURNS.items()} == TASKS
@@ -147,7 +149,7 @@ def _cache(arms, tasks, seeds, evaluations=3):
 
 
 def test_a_block_summary_reports_raw_and_expert_normalised_scores_and_keeps_the_global_generator():
-    tasks, arms, seeds = [("walker", "stand"), ("quadruped", "jump")], ["scratch", "warm"], [0, 1, 2]
+    tasks, arms, seeds = [("walker", "stand"), ("quadruped", "jump")], ["scratch", DEFAULT], [0, 1, 2]
     cache = _cache(arms, tasks, seeds)
     np.random.seed(123)
     state = np.random.get_state()[1].copy()
@@ -155,20 +157,20 @@ def test_a_block_summary_reports_raw_and_expert_normalised_scores_and_keeps_the_
     # rliable draws from numpy's global generator; the summary puts it back as it was.
     np.testing.assert_array_equal(np.random.get_state()[1], state)
 
-    stand = summary["per_task"][0]["warm"]
-    finals = [cache[study.run_key("walker", "stand", "warm", seed)]["returns"][-1] for seed in seeds]
+    stand = summary["per_task"][0][DEFAULT]
+    finals = [cache[study.run_key("walker", "stand", DEFAULT, seed)]["returns"][-1] for seed in seeds]
     assert stand["mean"] == pytest.approx(np.mean(finals))
     assert stand["expert_normalized"] == {
         "mean": pytest.approx(np.mean(finals) / 984.0),
         "std": pytest.approx(np.std(finals) / 984.0),
     }
-    assert set(summary["aggregate"]["warm"]["expert_normalized"]["domains"]) == {"walker", "quadruped"}
-    # warm's returns all lie above scratch's.
-    assert summary["improvement"] == {"arm": "warm", "over": "scratch", "value": 1.0, "ci": [1.0, 1.0]}
+    assert set(summary["aggregate"][DEFAULT]["expert_normalized"]["domains"]) == {"walker", "quadruped"}
+    # The default arm's returns all lie above scratch's.
+    assert summary["improvement"] == {"arm": DEFAULT, "over": "scratch", "value": 1.0, "ci": [1.0, 1.0]}
     profile = summary["profile"]
     assert profile["thresholds"][0] == 0.0 and len(profile["thresholds"]) == 101
-    assert profile["arms"]["warm"]["fraction"][0] == 1.0 and profile["arms"]["warm"]["fraction"][-1] == 0.0
-    assert summarise_block(cache, {"arms": ["warm"], "tasks": tasks, "seeds": seeds}, FEW)["improvement"] is None
+    assert profile["arms"][DEFAULT]["fraction"][0] == 1.0 and profile["arms"][DEFAULT]["fraction"][-1] == 0.0
+    assert summarise_block(cache, {"arms": [DEFAULT], "tasks": tasks, "seeds": seeds}, FEW)["improvement"] is None
 
 
 def test_the_performance_profile_figure_is_written_beside_the_studys(tmp_path):
@@ -183,8 +185,8 @@ def test_the_performance_profile_figure_is_written_beside_the_studys(tmp_path):
 # The arms and the flags.
 
 
-def test_each_ablation_arm_switches_one_element_of_the_default_warm_start():
-    default = WarmStart()
+def test_each_ablation_arm_switches_one_element_of_the_warm_arm():
+    default = WarmStart(anchor="mean")
     expected = {
         "warm-policy-warmup": replace(default, policy_warmup=False),
         "warm-critic-warmup": replace(default, critic_warmup_steps=0),
@@ -195,6 +197,8 @@ def test_each_ablation_arm_switches_one_element_of_the_default_warm_start():
     assert study.ABLATION_ARMS == tuple(expected)
     assert {arm: study.arm_warm_start(arm) for arm in study.ABLATION_ARMS} == expected
     assert study.arm_warm_start("warm") == default
+    # Without its anchor, the warm start is WarmStart's defaults: make_finetune_model's, the default arm.
+    assert study.arm_warm_start(study.DEFAULT_ARM) == WarmStart()
     assert study.arm_warm_start("plain") is None and study.arm_warm_start("scratch") is None
     assert study.arm_label("warm-anchor") == "warm start without anchor"
     assert study.arm_label("warm+lr-ramp") == "warm start with lr ramp"
@@ -212,7 +216,7 @@ def test_a_cached_run_made_with_another_warm_start_is_redone():
 def test_warm_start_flag_replaces_the_defaults_of_every_warm_arm_and_their_cache_entries():
     base = study.parse_warm_start('{"anchor_steps": 20000, "anchor_weight": 2.0}')
     assert base == {"anchor_steps": 20000, "anchor_weight": 2.0}
-    assert study.arm_warm_start("warm", base) == WarmStart(anchor_steps=20000, anchor_weight=2.0)
+    assert study.arm_warm_start("warm", base) == WarmStart(anchor="mean", anchor_steps=20000, anchor_weight=2.0)
     # An ablation arm's own switch still applies on top of the replaced defaults.
     assert study.arm_warm_start("warm-anchor", base) == WarmStart(anchor=None, anchor_steps=20000, anchor_weight=2.0)
     assert study.arm_warm_start("plain", base) is None
@@ -283,8 +287,9 @@ def test_blocks_share_runs_and_the_ablation_block_keeps_warm_as_its_reference():
     assert blocks["ablation"]["arms"] == ["warm", *study.ABLATION_ARMS]
     assert blocks["ablation"]["tasks"] == [("walker", "stand"), ("walker", "walk")]
     grid = study.grid_runs(blocks)
-    # Main: 3 arms x 2 tasks x 2 seeds; ablation: 6 arms x 2 tasks, less warm on walker stand seed 0 (in both).
-    assert len(grid) == len(set(grid)) == 12 + 12 - 1
+    # Main: 4 arms x 2 tasks x 2 seeds; ablation: 6 arms x 2 tasks, less warm and the default arm (an ablation arm
+    # too) on walker stand seed 0 (in both).
+    assert len(grid) == len(set(grid)) == 16 + 12 - 2
     assert "ablation" not in study.study_blocks(FinetuneStudyConfig(ablation_arms=[]))
 
 
@@ -482,29 +487,30 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
     assert written["config"]["blocks"]["ablation"] == ablation
 
     main = written["blocks"]["main"]
-    warm = next(run for run in written["runs"] if run["arm"] == "warm")
-    assert main["default_arm"] == study.DEFAULT_ARM == written["checks"]["default_arm"]
+    default = next(run for run in written["runs"] if run["arm"] == DEFAULT)
+    assert main["default_arm"] == DEFAULT == written["checks"]["default_arm"]
     # One task, one seed: the IQM is that run's return, every resample alike.
-    final, score = warm["final_return"], warm["final_return"] / 984.0
-    assert main["aggregate"]["warm"]["final"] == {"iqm": {"value": final, "ci": [final, final]}}
-    assert main["aggregate"]["warm"]["expert_normalized"]["iqm"] == {"value": score, "ci": [score, score]}
-    assert main["aggregate"]["warm"]["curve"]["iqm"] == warm["returns"]
-    assert main["per_task"][0]["warm"]["initial"] == {"mean": warm["returns"][0], "std": 0.0}
-    assert main["per_task"][0]["warm"]["expert_normalized"] == {"mean": score, "std": 0.0}
-    assert main["improvement"]["arm"] == "warm" and main["improvement"]["over"] == "scratch"
+    final, score = default["final_return"], default["final_return"] / 984.0
+    assert main["aggregate"][DEFAULT]["final"] == {"iqm": {"value": final, "ci": [final, final]}}
+    assert main["aggregate"][DEFAULT]["expert_normalized"]["iqm"] == {"value": score, "ci": [score, score]}
+    assert main["aggregate"][DEFAULT]["curve"]["iqm"] == default["returns"]
+    assert main["per_task"][0][DEFAULT]["initial"] == {"mean": default["returns"][0], "std": 0.0}
+    assert main["per_task"][0][DEFAULT]["expert_normalized"] == {"mean": score, "std": 0.0}
+    assert main["improvement"]["arm"] == DEFAULT and main["improvement"]["over"] == "scratch"
     assert written["checks"]["never_hurts"]["of"] == 1 and written["checks"]["pays"]["of"] == 1
     assert written["checks"]["worth_it"]["met"] is not None
     assert (tmp_path / "study.png").stat().st_size > 10_000
     assert (tmp_path / "study_profile.png").stat().st_size > 10_000
 
     out = capsys.readouterr().out
-    assert "| domain | task | SAC from scratch | plain hand-off | warm start | step 0: scratch / plain / warm |" in out
+    header = "| domain | task | SAC from scratch | plain hand-off | warm start | warm start without anchor |"
+    assert header + " step 0: scratch / plain / warm / warm-anchor |" in out
     assert "| IQM [95 % CI] | 1 tasks x 1 seeds |" in out and "warm start without anchor" in out
     assert (
         "| IQM [95 % CI] | expert-normalised | " in out and "| optimality gap [95 % CI] | expert-normalised | " in out
     )
-    assert "- never hurts (warm's final >= " in out and "- pays (" in out and "- worth it (" in out
-    assert "Probability of improvement, P(warm > scratch) on the expert-normalised scores: " in out
+    assert f"- never hurts ({DEFAULT}'s final >= " in out and "- pays (" in out and "- worth it (" in out
+    assert f"Probability of improvement, P({DEFAULT} > scratch) on the expert-normalised scores: " in out
 
     # A second call finds every run in the cache and trains nothing.
     def no_training(*args, **kwargs):
@@ -524,7 +530,7 @@ def test_the_expansion_arms_fine_tune_through_policy_expansion(tmp_path, pretrai
         assert run["timesteps"] == [0, 150, 300] and run["final_return"] >= 0 and run["warm_start"] is None
     assert study.arm_label("expansion") == "policy expansion"
     # Without the default arm and scratch the goals are not checked, and there is no improvement to measure.
-    assert results["checks"]["pays"] == {"met": None, "not_checked": "needs the warm and scratch arms"}
+    assert results["checks"]["pays"] == {"met": None, "not_checked": f"needs the {DEFAULT} and scratch arms"}
     assert results["blocks"]["main"]["improvement"] is None
 
 
