@@ -68,8 +68,6 @@ PAYS_FRACTION = 0.75
 # ... and its IQM is this many times scratch's, and on this domain no worse than the warm start's.
 WORTH_IT_FACTOR = 2.0
 WORTH_IT_DOMAIN = "walker"
-# The forgetting-dip floor (a fraction of the step-0 return) that the warm-start tuning draws.
-DIP_FLOOR = 0.9
 
 
 def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any]:

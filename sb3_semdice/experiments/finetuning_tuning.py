@@ -24,7 +24,7 @@ import numpy as np
 
 from sb3_semdice.experiments.finetuning import WARM, FinetuneStudyConfig
 from sb3_semdice.experiments.finetuning_report import report_study
-from sb3_semdice.experiments.finetuning_results import DIP_FLOOR, normalised_area, run_finetune_study
+from sb3_semdice.experiments.finetuning_results import normalised_area, run_finetune_study
 from sb3_semdice.experiments.grid import relative_to, save_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 
@@ -32,7 +32,9 @@ REPORTED_SEEDS = range(0, 3)
 TASKS = ("stand", "walk", "flip")
 # WarmStart's anchor and critic warm-up before this study: every variant states them, so that its runs do not change
 # meaning when WarmStart's defaults do.
-BASE = {"critic_warmup_steps": 1000, "anchor_weight": 1.0, "anchor_steps": 5000}
+BASE = {"critic_warmup_steps": 1000, "anchor": "mean", "anchor_weight": 1.0, "anchor_steps": 5000}
+# The forgetting-dip floor (a fraction of the step-0 return) that the figure draws.
+DIP_FLOOR = 0.9
 VARIANTS: dict[str, dict[str, Any]] = {
     "base": BASE,
     "anchor20k": {**BASE, "anchor_steps": 20_000},
