@@ -3,7 +3,8 @@
 For each domain and seed, SEMDICE is pre-trained on ``urlb/<domain>-pretrain-v0`` (rewards hidden) for
 ``--pretrain-steps``, or the model that ``scripts/benchmark_urlb.py --save-models`` saved is taken
 (``--pretrained-dir``). Then SAC is trained on each task for ``--finetune-steps`` in each arm (``scratch``, the
-``plain`` hand-off, the ``warm`` start and its ablations), with the same networks, hyperparameters, seed and budget.
+``plain`` hand-off, the ``warm`` start and its ablations, the default hand-off from SEMDICE, APT or CIC), with the
+same networks, hyperparameters, seed and budget.
 ``--arms`` run on ``--tasks`` x ``--seeds``; ``--ablation-arms`` run, beside ``warm`` as their reference, on
 ``--ablation-tasks`` (``domain/task`` ids) x ``--ablation-seeds``: one grid of runs, reported as two blocks, each per
 task (mean ± std over seeds) and per arm (the IQM over tasks x seeds with a stratified bootstrap 95 % interval). The
@@ -11,13 +12,16 @@ warm start's goals are checked on the main block. The study lives in ``sb3_semdi
 configuration in ``finetuning``, its runs and their cache in ``finetuning_runs``, its summaries and goals in
 ``finetuning_results``, its tables and figure in ``finetuning_report``.
 
-Finished runs are cached under ``--cache-dir``: a re-run skips them, so an interrupted study resumes. The runs go
+Finished runs are cached under ``--cache-dir`` (``benchmarks/finetune_cache``, whose ``runs.json`` files are
+committed): a re-run skips them, so an interrupted study resumes, in a fresh clone too. The runs go
 serially by default, on a local Ray with ``--workers N``, on a Ray cluster with ``--ray-address`` (whose nodes must
 share the cache folder).
 
-Usage (the study's budget on a CPU)::
+Usage (the reported study, and the comparison of the pre-training methods through the default hand-off)::
 
-    OMP_NUM_THREADS=1 python scripts/finetune_study.py --pretrained-dir runs/urlb_pretrain_models --workers 2
+    OMP_NUM_THREADS=1 MUJOCO_GL=disable python scripts/finetune_study.py --ablation-arms --workers 2
+    OMP_NUM_THREADS=1 MUJOCO_GL=disable python scripts/finetune_study.py --arms scratch warm-anchor apt cic \
+        --ablation-arms --workers 2
 """
 
 from __future__ import annotations
@@ -77,7 +81,10 @@ def parse_args(argv: list[str] | None) -> tuple[FinetuneStudyConfig, argparse.Na
     add_budget_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/finetune_study.json"))
     parser.add_argument("--figure", type=Path, default=Path("benchmarks/finetune_study.png"))
-    parser.add_argument("--cache-dir", type=Path, default=defaults.cache_dir, help="models and finished runs")
+    parser.add_argument(
+        "--cache-dir", type=Path, default=ROOT / "benchmarks" / "finetune_cache",
+        help="models and finished runs (the runs are committed, the models are not: a fresh clone resumes)",
+    )  # fmt: skip
     parser.add_argument(
         "--workers", type=int, default=defaults.workers, help="runs at a time, on a local Ray (1: serially, no Ray)"
     )

@@ -17,6 +17,7 @@ from rliable import library as rly
 from rliable import metrics
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.baselines import APT, CIC
 from sb3_semdice.envs import TASKS
 from sb3_semdice.experiments import finetuning as study
 from sb3_semdice.experiments import finetuning_results
@@ -166,11 +167,11 @@ def test_a_block_summary_reports_raw_and_expert_normalised_scores_and_keeps_the_
     }
     assert set(summary["aggregate"][DEFAULT]["expert_normalized"]["domains"]) == {"walker", "quadruped"}
     # The default arm's returns all lie above scratch's.
-    assert summary["improvement"] == {"arm": DEFAULT, "over": "scratch", "value": 1.0, "ci": [1.0, 1.0]}
+    assert summary["improvement"] == [{"arm": DEFAULT, "over": "scratch", "value": 1.0, "ci": [1.0, 1.0]}]
     profile = summary["profile"]
     assert profile["thresholds"][0] == 0.0 and len(profile["thresholds"]) == 101
     assert profile["arms"][DEFAULT]["fraction"][0] == 1.0 and profile["arms"][DEFAULT]["fraction"][-1] == 0.0
-    assert summarise_block(cache, {"arms": [DEFAULT], "tasks": tasks, "seeds": seeds}, FEW)["improvement"] is None
+    assert summarise_block(cache, {"arms": [DEFAULT], "tasks": tasks, "seeds": seeds}, FEW)["improvement"] == []
 
 
 def test_the_performance_profile_figure_is_written_beside_the_studys(tmp_path):
@@ -496,7 +497,11 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
     assert main["aggregate"][DEFAULT]["curve"]["iqm"] == default["returns"]
     assert main["per_task"][0][DEFAULT]["initial"] == {"mean": default["returns"][0], "std": 0.0}
     assert main["per_task"][0][DEFAULT]["expert_normalized"] == {"mean": score, "std": 0.0}
-    assert main["improvement"]["arm"] == DEFAULT and main["improvement"]["over"] == "scratch"
+    assert [(entry["arm"], entry["over"]) for entry in main["improvement"]] == [
+        (DEFAULT, "scratch"),
+        (DEFAULT, "plain"),
+        (DEFAULT, "warm"),
+    ]
     assert written["checks"]["never_hurts"]["of"] == 1 and written["checks"]["pays"]["of"] == 1
     assert written["checks"]["worth_it"]["met"] is not None
     assert (tmp_path / "study.png").stat().st_size > 10_000
@@ -531,7 +536,7 @@ def test_the_expansion_arms_fine_tune_through_policy_expansion(tmp_path, pretrai
     assert study.arm_label("expansion") == "policy expansion"
     # Without the default arm and scratch the goals are not checked, and there is no improvement to measure.
     assert results["checks"]["pays"] == {"met": None, "not_checked": f"needs the {DEFAULT} and scratch arms"}
-    assert results["blocks"]["main"]["improvement"] is None
+    assert results["blocks"]["main"]["improvement"] == []
 
 
 @pytest.mark.parametrize(
@@ -553,7 +558,7 @@ def test_a_model_with_semdices_default_networks_is_adopted(tmp_path):
     models.mkdir()
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=0).save(models / "walker_semdice_seed0.zip")
     config = FinetuneStudyConfig(domains=["walker"], pretrained_dir=models, pretrain_steps=0)
-    runs.adopt_pretrained(config, tmp_path / "cache", [("walker", 0)])
+    runs.adopt_pretrained(config, tmp_path / "cache", [("walker", 0, "semdice")])
     assert study.pretrained_path(tmp_path / "cache", "walker", 0).exists()
 
 
@@ -567,19 +572,83 @@ def test_a_re_made_model_or_a_changed_default_gets_runs_of_its_own(tmp_path, mon
         return FinetuneStudyConfig(domains=["walker"], pretrained_dir=folder, pretrain_steps=0)
 
     adopting = adopting_from(models)
-    before = runs.run_settings(adopting, [("walker", 0)])
+    before = runs.run_settings(adopting, [("walker", 0, "semdice")])
     assert set(before["pretrained_models"]) == {"walker_seed0"}
     # The same models in another folder keep their runs.
     models.rename(tmp_path / "moved")
-    assert runs.run_settings(adopting_from(tmp_path / "moved"), [("walker", 0)]) == before
+    assert runs.run_settings(adopting_from(tmp_path / "moved"), [("walker", 0, "semdice")]) == before
     (tmp_path / "moved").rename(models)
     SEMDICE("MlpPolicy", "urlb/walker-pretrain-v0", buffer_size=256, seed=1).save(model_path)
-    assert runs.run_settings(adopting, [("walker", 0)])["pretrained_models"] != before["pretrained_models"]
+    assert runs.run_settings(adopting, [("walker", 0, "semdice")])["pretrained_models"] != before["pretrained_models"]
     with pytest.raises(SystemExit, match=r"has no walker_semdice_seed1\.zip"):
-        runs.run_settings(adopting, [("walker", 1)])
+        runs.run_settings(adopting, [("walker", 1, "semdice")])
 
     pretraining = FinetuneStudyConfig(domains=["walker"])
-    defaults = runs.run_settings(pretraining, [("walker", 0)])["semdice_defaults"]
+    defaults = runs.run_settings(pretraining, [("walker", 0, "semdice")])["semdice_defaults"]
     assert defaults["SEMDICEPolicy"]["n_critics"] == 1
-    monkeypatch.setattr(runs, "semdice_defaults", lambda: {**defaults, "SEMDICE": {"knn_k": 99}})
-    assert runs.run_settings(pretraining, [("walker", 0)])["semdice_defaults"] != defaults
+    monkeypatch.setattr(runs, "semdice_defaults", lambda: {**defaults, "SEMDICE": {**defaults["SEMDICE"], "knn_k": 99}})
+    assert runs.run_settings(pretraining, [("walker", 0, "semdice")])["semdice_defaults"] != defaults
+
+
+@pytest.fixture(scope="module")
+def every_method_dir(pretrained_dir, tmp_path_factory):
+    """The SEMDICE model of ``pretrained_dir`` beside an APT and a CIC model, as the URLB benchmark saves them."""
+    folder = tmp_path_factory.mktemp("methods")
+    (folder / "walker_semdice_seed0.zip").write_bytes((pretrained_dir / "walker_semdice_seed0.zip").read_bytes())
+    common = dict(learning_starts=100, batch_size=32, buffer_size=PRETRAIN_STEPS, seed=0)
+    APT("MlpPolicy", "urlb/walker-pretrain-v0", policy_kwargs=dict(net_arch=[WIDTH, WIDTH]), **common).learn(
+        PRETRAIN_STEPS
+    ).save(folder / "walker_apt_seed0.zip")
+    cic_policy = dict(net_arch=[WIDTH, WIDTH], encoder_net_arch=[WIDTH])
+    CIC("MlpPolicy", "urlb/walker-pretrain-v0", skill_dim=4, policy_kwargs=cic_policy, **common).learn(
+        PRETRAIN_STEPS
+    ).save(folder / "walker_cic_seed0.zip")
+    return folder
+
+
+def test_apt_and_cic_arms_fine_tune_their_models_through_the_default_hand_off(
+    tmp_path, every_method_dir, few_resamples
+):
+    config = _config(tmp_path, every_method_dir, arms=["scratch", DEFAULT, "apt", "cic"], ablation_arms=[])
+    results = _study(config, tmp_path)
+    by_arm = {run["arm"]: run for run in results["runs"]}
+    assert sorted(by_arm) == sorted(["scratch", DEFAULT, "apt", "cic"])
+    # The same hand-off from each method: the default arm's warm start.
+    assert by_arm["apt"]["warm_start"] == by_arm["cic"]["warm_start"] == by_arm[DEFAULT]["warm_start"]
+    assert set(results["config"]["pretrained_models"]) == {"walker_seed0", "walker_apt_seed0", "walker_cic_seed0"}
+    # Each arm starts from its own actor: their step-0 evaluations differ.
+    initial = {arm: run["returns"][0] for arm, run in by_arm.items()}
+    assert len({initial[DEFAULT], initial["apt"], initial["cic"]}) == 3
+    improvement = results["blocks"]["main"]["improvement"]
+    assert [entry["over"] for entry in improvement] == ["scratch", "apt", "cic"]
+    assert study.arm_label("cic") == "CIC, default hand-off"
+    cache = tmp_path / "cache"
+    (folder,) = cache.iterdir()
+    assert (folder / "pretrained" / "walker_apt_seed0.zip").exists()
+    assert (folder / "pretrained" / "walker_cic_seed0.zip").exists()
+
+
+def test_an_adopted_apt_or_cic_arm_needs_its_model(tmp_path, pretrained_dir):
+    with pytest.raises(SystemExit, match=r"has no walker_cic_seed0\.zip; pre-train it or drop the cic arm"):
+        _study(_config(tmp_path, pretrained_dir, arms=["cic"], ablation_arms=[]), tmp_path)
+
+
+def test_the_study_pre_trains_apt_and_cic_with_semdices_budget(tmp_path, few_resamples):
+    config = _config(tmp_path, None, arms=["scratch", "apt"], ablation_arms=[])
+    semdice = runs.semdice_defaults()["SEMDICE"]
+    for method in ("apt", "cic"):
+        kwargs = runs.baseline_config(config, method)
+        assert kwargs["learning_starts"] == config.learning_starts and kwargs["buffer_size"] == PRETRAIN_STEPS
+        assert kwargs["train_freq"] == semdice["train_freq"] and kwargs["batch_size"] == config.batch_size
+        assert kwargs["policy_kwargs"]["net_arch"] == [WIDTH, WIDTH]
+    assert runs.baseline_config(config, "cic")["policy_kwargs"]["encoder_net_arch"] == [WIDTH, WIDTH]
+
+    results = _study(config, tmp_path)
+    assert set(results["config"]["baseline_pretraining"]) == {"apt", "cic"}
+    assert list(results["pretrain_seconds"]) == ["walker/pretrain-apt/seed0"]
+    assert "pretrain-apt" in results["seconds_per_1k_steps"]
+    (folder,) = (tmp_path / "cache").iterdir()
+    assert (folder / "pretrained" / "walker_apt_seed0.zip").exists()
+    assert not (folder / "pretrained" / "walker_seed0.zip").exists()
+    apt = next(run for run in results["runs"] if run["arm"] == "apt")
+    assert apt["warm_start"] == study.recorded_warm_start(DEFAULT)

@@ -12,6 +12,10 @@ hyperparameters, seed and budget:
 * ``warm``: the warm start with its anchor (``WarmStart``'s defaults until the choice of the default hand-off);
 * ``trial``: the warm start after a trial in which the task's rewards decide between the pre-trained actor and SAC's
   own fresh one (``WarmStart``'s ``trial_starts``);
+* ``apt`` and ``cic``: the default hand-off from APT's and CIC's models (CIC's with its fine-tuning skill),
+  pre-trained with SEMDICE's budget, networks and update rate, or taken from ``pretrained_dir`` beside SEMDICE's
+  (``scripts/benchmark_urlb.py --methods semdice apt cic --save-models``): the same hand-off from each pre-training
+  method;
 * the ablations ``warm-<element>``: the warm start with one element switched off, and ``warm+lr-ramp`` with the
   (by default off) actor learning-rate ramp switched on; ``warm-anchor``, the warm start without its anchor, is
   ``WarmStart``'s defaults and so ``make_finetune_model``'s (``DEFAULT_ARM``).
@@ -56,7 +60,12 @@ EXPANSION_ARMS: dict[str, dict[str, Any]] = {
     "expansion": {},
     "expansion+prior-learner": {"learner": "prior"},
 }
-ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS)
+SEMDICE_METHOD = "semdice"
+# The arms fine-tuned from another pre-training method's model through the default hand-off, as the default arm is
+# from SEMDICE's: the method whose model each pre-trains (or takes from pretrained_dir).
+METHOD_ARMS: dict[str, str] = {"apt": "apt", "cic": "cic"}
+METHOD_NAMES = {"apt": "APT", "cic": "CIC"}
+ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS, *METHOD_ARMS)
 WARM = "warm"
 ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
 # The arm that make_finetune_model's defaults build: WarmStart's defaults, chosen by docs/benchmarks/handoff.rst's rule.
@@ -95,9 +104,9 @@ class FinetuneStudyConfig:
     :param ablation_seeds: the ablation block's seeds: by default a tuning seed, not one of the reported ``seeds``, as
         the ablations choose ``WarmStart``'s defaults
     :param warm_start: ``WarmStart`` fields that replace its defaults in every warm arm
-    :param pretrain_steps: SEMDICE env steps per domain and seed
-    :param pretrained_dir: a folder of SEMDICE models (``scripts/benchmark_urlb.py --save-models``) to fine-tune
-        instead of pre-training
+    :param pretrain_steps: env steps of each pre-training (SEMDICE's, and APT's and CIC's for their arms)
+    :param pretrained_dir: a folder of pre-trained models (``scripts/benchmark_urlb.py --save-models``) to fine-tune
+        instead of pre-training: SEMDICE's, and APT's and CIC's for their arms
     :param finetune_steps: SAC env steps per task and seed
     :param net_width: width of the two hidden layers of every network
     :param batch_size: the batch size of every method
@@ -197,6 +206,8 @@ def arm_label(arm: str) -> str:
         return "warm start after a trial (pre-trained or fresh actor)"
     if arm in EXPANSION_ARMS:
         return "policy expansion" + (" (the learner starts as the prior)" if EXPANSION_ARMS[arm] else "")
+    if arm in METHOD_ARMS:
+        return f"{METHOD_NAMES[METHOD_ARMS[arm]]}, default hand-off"
     element = arm[len(WARM) + 1 :].replace("-", " ")
     return f"warm start without {element}" if arm.startswith(f"{WARM}-") else f"warm start with {element}"
 
@@ -206,6 +217,8 @@ def arm_warm_start(arm: str, base: dict[str, Any] | None = None) -> WarmStart | 
     :param base: ``WarmStart`` fields that replace its defaults in every warm arm (``--warm-start``)
     :return: the arm's warm start; ``None`` for SAC from scratch and the plain hand-off
     """
+    if arm in METHOD_ARMS:
+        return arm_warm_start(DEFAULT_ARM, base)
     overrides = HANDOFF_ARMS.get(arm)
     if overrides is None:
         return None
@@ -279,14 +292,27 @@ def run_key(domain: str, task: str, arm: str, seed: int) -> str:
     return f"{domain}/{task}/{arm}/seed{seed}"
 
 
-def pretrain_key(domain: str, seed: int) -> str:
+def pretrain_key(domain: str, seed: int, method: str = SEMDICE_METHOD) -> str:
     """:return: the cache key of one pre-training run"""
-    return f"{domain}/pretrain/seed{seed}"
+    run = "pretrain" if method == SEMDICE_METHOD else f"pretrain-{method}"
+    return f"{domain}/{run}/seed{seed}"
 
 
-def pretrained_path(folder: Path, domain: str, seed: int) -> Path:
-    """:return: where the domain's SEMDICE model pre-trained with this seed is cached"""
-    return folder / "pretrained" / f"{domain}_seed{seed}.zip"
+def arm_method(arm: str) -> str | None:
+    """:return: the pre-training method whose model the arm fine-tunes (``None`` for SAC from scratch)"""
+    if arm == SCRATCH:
+        return None
+    return METHOD_ARMS.get(arm, SEMDICE_METHOD)
+
+
+def model_name(domain: str, seed: int, method: str = SEMDICE_METHOD) -> str:
+    """:return: the name of a model in the cache and in the run settings (SEMDICE's as it has always been)"""
+    return f"{domain}_seed{seed}" if method == SEMDICE_METHOD else f"{domain}_{method}_seed{seed}"
+
+
+def pretrained_path(folder: Path, domain: str, seed: int, method: str = SEMDICE_METHOD) -> Path:
+    """:return: where the domain's model pre-trained by ``method`` with this seed is cached"""
+    return folder / "pretrained" / f"{model_name(domain, seed, method)}.zip"
 
 
 def study_tasks(config: FinetuneStudyConfig) -> list[tuple[str, str]]:

@@ -28,8 +28,7 @@ def report_study(results: dict[str, Any], out: Path, figure: Path) -> None:
         print(f"\n{name.capitalize()} block: final evaluation return, mean ± std over seeds (expert-normalised mean)")
         print(markdown_table(summary))
     print(f"\n{describe_checks(results['checks'])}")
-    improvement = results["blocks"]["main"]["improvement"]
-    if improvement is not None:
+    for improvement in results["blocks"]["main"]["improvement"]:
         print(describe_improvement(improvement))
     print(f"\nWrote {out}, {figure} and {profiles}")
     timing = results["seconds_per_1k_steps"]

@@ -8,8 +8,8 @@ Precipice"), each aggregate with a stratified bootstrap 95 % interval (``BOOTSTR
 of the final returns and of each evaluation along the curve; on the expert-normalised final scores the IQM (pooled
 and per domain), the optimality gap (how far the scores fall short of the expert's, 1.0) and the performance profile.
 It also reports the area under the curve normalised by the step-0 return (:func:`normalised_area`) and the
-probability that the default arm improves on scratch (:func:`improvement_probability`). The default arm's goals are
-checked on the main block (:func:`check_goals`).
+probability that the default arm improves on each other arm (:func:`improvement_probability`). The default arm's
+goals are checked on the main block (:func:`check_goals`).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from sb3_semdice.experiments.finetuning import (
     SCRATCH,
     WARM,
     FinetuneStudyConfig,
+    arm_method,
     grid_runs,
     pretrain_key,
     recorded_warm_start,
@@ -84,7 +85,7 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
     os.environ.setdefault("MUJOCO_GL", "disable")
     blocks = study_blocks(config)
     grid = grid_runs(blocks)
-    pretrained = sorted({(domain, seed) for domain, _, arm, seed in grid if arm != SCRATCH})
+    pretrained = sorted({(domain, seed, method) for domain, _, arm, seed in grid if (method := arm_method(arm))})
     settings = run_settings(config, pretrained)
     folder = cache_folder(config, settings)
     folder.mkdir(parents=True, exist_ok=True)
@@ -96,7 +97,7 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
     if config.pretrained_dir is not None:
         settings["pretrained_dir"] = relative_to(config.pretrained_dir, root)
     runs = [cache[run_key(*run)] for run in grid]
-    pretrain_keys = [pretrain_key(domain, seed) for domain, seed in pretrained]
+    pretrain_keys = [pretrain_key(*model) for model in pretrained]
     pretrain_seconds = {key: cache[key]["seconds"] for key in pretrain_keys if key in cache}
     summaries = {name: summarise_block(cache, block, BOOTSTRAP) for name, block in blocks.items()}
     summaries["main"] = {"default_arm": DEFAULT_ARM, **summaries["main"]}
@@ -106,7 +107,7 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
         "warm_starts": {
             arm: recorded_warm_start(arm, config.warm_start) for arm in dict.fromkeys(a for _, _, a, _ in grid)
         },
-        "seconds_per_1k_steps": seconds_per_1k_steps(config, list(pretrain_seconds.values()), runs),
+        "seconds_per_1k_steps": seconds_per_1k_steps(config, pretrain_seconds, runs),
         "pretrain_seconds": pretrain_seconds,
         "blocks": summaries,
         "checks": check_goals(summaries["main"]),
@@ -282,8 +283,8 @@ def summarise_block(cache: dict[str, Any], block: dict[str, Any], bootstrap: Boo
     :param bootstrap: the settings of every interval
     :return: the block's arms, tasks and seeds; ``per_task``: per task and arm its :func:`task_summary`;
         ``aggregate``: per arm its :func:`arm_aggregate`; ``profile``: the arms' :func:`performance_profiles` of the
-        expert-normalised final scores; ``improvement``: the probability that ``DEFAULT_ARM`` improves on scratch
-        (:func:`improvement_probability`), ``None`` unless the block has both
+        expert-normalised final scores; ``improvement``: the probability that ``DEFAULT_ARM`` improves on each other
+        arm of the block (:func:`improvement_probability`; none without ``DEFAULT_ARM``)
     """
     domains = [domain for domain, _ in block["tasks"]]
     curves = {arm: np.stack(block_curves(cache, block, arm), axis=1) for arm in block["arms"]}
@@ -308,13 +309,11 @@ def summarise_block(cache: dict[str, Any], block: dict[str, Any], bootstrap: Boo
     first_domain, first_task = block["tasks"][0]
     timesteps = cache[run_key(first_domain, first_task, block["arms"][0], block["seeds"][0])]["timesteps"]
     scores = {arm: arm_scores[..., -1] for arm, arm_scores in normalized.items()}
-    improvement = None
-    if DEFAULT_ARM in scores and SCRATCH in scores:
-        improvement = {
-            "arm": DEFAULT_ARM,
-            "over": SCRATCH,
-            **improvement_probability(scores[DEFAULT_ARM], scores[SCRATCH], bootstrap),
-        }
+    improvement = [
+        {"arm": DEFAULT_ARM, "over": arm, **improvement_probability(scores[DEFAULT_ARM], scores[arm], bootstrap)}
+        for arm in block["arms"]
+        if DEFAULT_ARM in scores and arm != DEFAULT_ARM
+    ]
     return {
         "arms": block["arms"],
         "tasks": [f"{domain}/{task}" for domain, task in block["tasks"]],
@@ -438,10 +437,17 @@ def no_worse_than_warm(main: dict[str, Any], default: str) -> dict[str, Any]:
 
 
 def seconds_per_1k_steps(
-    config: FinetuneStudyConfig, pretrain_seconds: list[float], runs: list[dict[str, Any]]
+    config: FinetuneStudyConfig, pretrain_seconds: dict[str, float], runs: list[dict[str, Any]]
 ) -> dict[str, float]:
-    """:return: the mean wall-clock time of 1000 steps of pre-training and of fine-tuning (its evaluations included)"""
+    """
+    :param pretrain_seconds: each pre-training's seconds, by :func:`~sb3_semdice.experiments.finetuning.pretrain_key`
+    :return: the mean wall-clock time of 1000 steps of fine-tuning (its evaluations included) and of each method's
+        pre-training (``pretrain`` for SEMDICE's, ``pretrain-apt`` and ``pretrain-cic``)
+    """
     timing = {"finetune": 1000 * float(np.mean([run["seconds"] for run in runs])) / config.finetune_steps}
-    if pretrain_seconds:
-        timing["pretrain"] = 1000 * float(np.mean(pretrain_seconds)) / config.pretrain_steps
+    by_method: dict[str, list[float]] = {}
+    for key, seconds in pretrain_seconds.items():
+        by_method.setdefault(key.split("/")[1], []).append(seconds)
+    for name, seconds_list in by_method.items():
+        timing[name] = 1000 * float(np.mean(seconds_list)) / config.pretrain_steps
     return timing

@@ -12,6 +12,7 @@ of :mod:`sb3_semdice.experiments.grid`: serial with one worker, on a local Ray w
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import shutil
@@ -27,23 +28,30 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from tqdm import tqdm
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.baselines import APT, CIC
 from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
 from sb3_semdice.experiments.callbacks import FixedStartsEvaluation, evaluate_from_fixed_starts
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
 from sb3_semdice.experiments.finetuning import (
     EXPANSION_ARMS,
+    METHOD_ARMS,
+    METHOD_NAMES,
     RUN_SETTINGS,
     SCRATCH,
+    SEMDICE_METHOD,
     FinetuneStudyConfig,
     arm_label,
+    arm_method,
     arm_warm_start,
+    model_name,
     pretrain_key,
     pretrained_path,
     recorded_warm_start,
     run_key,
 )
 from sb3_semdice.experiments.grid import GridRun, failure_message, load_json, run_grid
+from sb3_semdice.experiments.pretraining import ALGORITHMS, PretrainingSettings, method_config
 from sb3_semdice.finetune import make_finetune_model
 from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
@@ -81,17 +89,42 @@ def network_kwargs(config: FinetuneStudyConfig) -> dict[str, Any]:
     return {"net_arch": [config.net_width, config.net_width]}
 
 
-def pretrain(domain: str, seed: int, config: FinetuneStudyConfig, path: Path, progress: tqdm) -> dict[str, float]:
+def baseline_config(config: FinetuneStudyConfig, method: str) -> dict[str, Any]:
     """
-    Pre-train SEMDICE reward-free on the domain and save it.
+    :param method: ``"apt"`` or ``"cic"``
+    :return: the method's keyword arguments when the study pre-trains it: the URLB benchmark's settings of the
+        method (:func:`~sb3_semdice.experiments.pretraining.method_config`) with the study's budget, networks, batch
+        size and warm-up, and SEMDICE's update rate, so that every pre-training method gets the same
+    """
+    settings = PretrainingSettings(
+        steps=config.pretrain_steps,
+        learning_starts=config.learning_starts,
+        train_freq=semdice_defaults()["SEMDICE"]["train_freq"],
+        net_arch=network_kwargs(config)["net_arch"],
+        batch_size=config.batch_size,
+    )
+    return method_config(settings, method)
+
+
+def pretrain(
+    domain: str, seed: int, config: FinetuneStudyConfig, path: Path, method: str, progress: tqdm
+) -> dict[str, float]:
+    """
+    Pre-train SEMDICE (or, for their arms, APT or CIC: :func:`baseline_config`) reward-free on the domain and save it.
 
     :return: the wall-clock ``seconds`` it took
     """
     start = time.perf_counter()
     env = make_vec_env(urlb_env_id(domain, "pretrain"), seed=seed)
-    policy_kwargs = {**network_kwargs(config), "state_net_arch": network_kwargs(config)["net_arch"]}
-    kwargs = common_kwargs(config, config.pretrain_steps, seed)
-    model = SEMDICE("MlpPolicy", env, policy_kwargs=policy_kwargs, **kwargs)
+    model: SEMDICE | APT | CIC
+    if method == SEMDICE_METHOD:
+        policy_kwargs = {**network_kwargs(config), "state_net_arch": network_kwargs(config)["net_arch"]}
+        kwargs = common_kwargs(config, config.pretrain_steps, seed)
+        model = SEMDICE("MlpPolicy", env, policy_kwargs=policy_kwargs, **kwargs)
+    else:
+        # A copy: SB3 writes into the policy_kwargs it is given.
+        kwargs = copy.deepcopy(baseline_config(config, method))
+        model = ALGORITHMS[method]("MlpPolicy", env, seed=seed, device=config.device, **kwargs)
     model.learn(config.pretrain_steps, callback=ProgressCallback(progress))
     with atomic_path(path, suffix=".zip") as temporary:
         model.save(temporary)
@@ -99,31 +132,43 @@ def pretrain(domain: str, seed: int, config: FinetuneStudyConfig, path: Path, pr
     return {"seconds": time.perf_counter() - start}
 
 
-def pretrained_source(pretrained_dir: Path, domain: str, seed: int) -> Path:
-    """:return: ``pretrained_dir``'s model of ``domain`` and ``seed``, which must exist"""
-    source = pretrained_dir / f"{domain}_semdice_seed{seed}.zip"
+# A model the grid fine-tunes: its domain, seed and pre-training method.
+Pretrained = tuple[str, int, str]
+
+
+def pretrained_source(pretrained_dir: Path, domain: str, seed: int, method: str = SEMDICE_METHOD) -> Path:
+    """:return: ``pretrained_dir``'s model of ``domain``, ``seed`` and ``method``, which must exist"""
+    source = pretrained_dir / f"{domain}_{method}_seed{seed}.zip"
     if not source.exists():
-        raise SystemExit(f"error: --pretrained-dir has no {source.name}; pre-train it or drop --pretrained-dir.")
+        drop = "--pretrained-dir" if method == SEMDICE_METHOD else f"the {method} arm"
+        fix = f"pre-train it or drop {drop}"
+        raise SystemExit(
+            f"error: --pretrained-dir has no {source.name}; {fix} (scripts/benchmark_urlb.py --methods {method} "
+            "--save-models makes it)."
+        )
     return source
 
 
-def run_settings(config: FinetuneStudyConfig, pretrained: list[tuple[str, int]]) -> dict[str, Any]:
+def run_settings(config: FinetuneStudyConfig, pretrained: list[Pretrained]) -> dict[str, Any]:
     """
-    What every run's result depends on, hashed into the cache folder's name. Besides the budget, that is
-    each adopted model's content, or (when the study pre-trains) SEMDICE's class defaults: a re-made model
-    or a changed default must not reuse the runs of the old one. The folder the models lie in is not part
-    of it, so models moved elsewhere keep their runs.
+    What every run's result depends on, hashed into the cache folder's name. Besides the budget, that is each
+    adopted model's content, or (when the study pre-trains) SEMDICE's class defaults and APT's and CIC's settings
+    (:func:`baseline_config`): a re-made model or a changed default must not reuse the runs of the old one. The
+    folder the models lie in is not part of it, so models moved elsewhere keep their runs. As every adopted model is
+    part of it, arms that fine-tune APT's and CIC's adopted models are best run together with SEMDICE's, in one cache
+    folder.
 
-    :param pretrained: the (domain, seed) pairs whose model the grid fine-tunes
+    :param pretrained: the (domain, seed, method) triples whose model the grid fine-tunes
     """
     settings: dict[str, Any] = {name: getattr(config, name) for name in RUN_SETTINGS}
     models = config.pretrained_dir
     if models is None:
         settings["semdice_defaults"] = semdice_defaults()
+        settings["baseline_pretraining"] = {method: baseline_config(config, method) for method in METHOD_ARMS.values()}
         return settings
     settings["pretrained_models"] = {
-        f"{domain}_seed{seed}": hashlib.sha1(pretrained_source(models, domain, seed).read_bytes()).hexdigest()[:12]
-        for domain, seed in pretrained
+        model_name(*model): hashlib.sha1(pretrained_source(models, *model).read_bytes()).hexdigest()[:12]
+        for model in pretrained
     }
     return settings
 
@@ -135,20 +180,20 @@ def cache_folder(config: FinetuneStudyConfig, settings: dict[str, Any]) -> Path:
     return config.cache_dir.resolve() / fingerprint
 
 
-def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[tuple[str, int]]) -> None:
+def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[Pretrained]) -> None:
     """
     Put the models of ``pretrained_dir`` (``scripts/benchmark_urlb.py --save-models``'s
-    ``<domain>_semdice_seed<seed>.zip``) where the study looks for its pre-trained models, so that
+    ``<domain>_<method>_seed<seed>.zip``) where the study looks for its pre-trained models, so that
     nothing is pre-trained again.
 
     :param folder: the study's cache folder (:func:`cache_folder`)
-    :param needed: the (domain, seed) pairs whose model the grid fine-tunes
+    :param needed: the (domain, seed, method) triples whose model the grid fine-tunes
     :raises ValueError: for a configuration without ``pretrained_dir``
     """
     if config.pretrained_dir is None:
         raise ValueError("the configuration has no pretrained_dir to adopt models from.")
-    for domain, seed in needed:
-        source = pretrained_source(config.pretrained_dir, domain, seed)
+    for domain, seed, method in needed:
+        source = pretrained_source(config.pretrained_dir, domain, seed, method)
         data = load_from_zip_file(source, device="cpu", load_data=True)[0]
         if data is None:
             raise SystemExit(f"error: {source} holds no model data: pass a zip that SEMDICE.save wrote.")
@@ -159,7 +204,7 @@ def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[tup
                 f"pass --pretrain-steps {steps}."
             )
         # The fine-tuned arms take the pre-trained networks: scratch must get the same ones to be comparable.
-        # A model built with SEMDICE's default networks saved no net_arch: SACPolicy's default.
+        # A model built with SEMDICE's default networks saved no net_arch: SACPolicy's default (as APT's and CIC's).
         net_arch = data["policy_kwargs"].get("net_arch") or list(DEFAULT_NET_ARCH)
         if net_arch != network_kwargs(config)["net_arch"]:
             raise SystemExit(
@@ -167,7 +212,7 @@ def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[tup
                 f"{network_kwargs(config)['net_arch']}: pass the --net-width it was pre-trained with."
             )
         # Whole or not at all: the study takes a model that is there for a finished one.
-        with atomic_path(pretrained_path(folder, domain, seed), suffix=".zip") as temporary:
+        with atomic_path(pretrained_path(folder, domain, seed, method), suffix=".zip") as temporary:
             shutil.copyfile(source, temporary)
 
 
@@ -194,7 +239,7 @@ def finetune(
         path = pretrained_path(folder, domain, seed)
         model = make_finetune_model("sac", env, path, expansion=EXPANSION_ARMS[arm], **kwargs)
     else:
-        path = pretrained_path(folder, domain, seed)
+        path = pretrained_path(folder, domain, seed, arm_method(arm) or SEMDICE_METHOD)
         model = make_finetune_model("sac", env, path, warm_start=arm_warm_start(arm, config.warm_start), **kwargs)
 
     episodes = config.eval_episodes[domain]
@@ -241,18 +286,17 @@ def run_study(config: FinetuneStudyConfig, runs: list[tuple[str, str, str, int]]
     cache_path = folder / "runs.json"
     cache = load_json(cache_path)
     pending = [run for run in runs if not is_done(cache, *run, config.warm_start)]
-    to_pretrain = sorted(
-        {(d, s) for d, _, arm, s in pending if arm != SCRATCH and not pretrained_path(folder, d, s).exists()}
-    )
+    models = {(d, s, method) for d, _, arm, s in pending if (method := arm_method(arm))}
     pretraining = {
-        (domain, seed): GridRun(
-            pretrain_key(domain, seed),
-            f"pre-training SEMDICE on {domain}, seed {seed}",
+        (domain, seed, method): GridRun(
+            pretrain_key(domain, seed, method),
+            f"pre-training {METHOD_NAMES.get(method, 'SEMDICE')} on {domain}, seed {seed}",
             pretrain,
-            (domain, seed, config, pretrained_path(folder, domain, seed)),
+            (domain, seed, config, pretrained_path(folder, domain, seed, method), method),
             config.pretrain_steps,
         )
-        for domain, seed in to_pretrain
+        for domain, seed, method in sorted(models)
+        if not pretrained_path(folder, domain, seed, method).exists()
     }
     finetuning = {
         (domain, task, arm, seed): GridRun(
@@ -269,11 +313,11 @@ def run_study(config: FinetuneStudyConfig, runs: list[tuple[str, str, str, int]]
     with tqdm(total=total, desc="finetune study", unit="step", unit_scale=True) as progress:
         failed = run_grid([*pretraining.values(), *scratch], cache_path, progress, config.workers, config.ray_address)
         failed_keys = {run.key for run in failed}
-        not_pretrained = {pair for pair, run in pretraining.items() if run.key in failed_keys}
-        from_semdice = [((d, s), run) for (d, _, arm, s), run in finetuning.items() if arm != SCRATCH]
+        not_pretrained = {model for model, run in pretraining.items() if run.key in failed_keys}
+        from_models = [((d, s, arm_method(arm)), run) for (d, _, arm, s), run in finetuning.items() if arm != SCRATCH]
         # A fine-tuning run whose pre-training failed fails with it.
-        failed += [run for pair, run in from_semdice if pair in not_pretrained]
-        ready = [run for pair, run in from_semdice if pair not in not_pretrained]
+        failed += [run for model, run in from_models if model in not_pretrained]
+        ready = [run for model, run in from_models if model not in not_pretrained]
         failed += run_grid(ready, cache_path, progress, config.workers, config.ray_address)
     if failed:
         raise SystemExit(failure_message(failed))

@@ -7,8 +7,10 @@ the step, where torch would fail later with a message that names neither, or wri
 
 from __future__ import annotations
 
+import functools
 import io
 import math
+import operator
 import pathlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -111,10 +113,11 @@ def batch_sums(replay_data: Any, with_initial_observations: bool) -> dict[str, t
     names = ["observations", "next_observations", "actions"] + (
         ["initial_observations"] if with_initial_observations else []
     )
-    sums = {}
+    sums: dict[str, th.Tensor] = {}
     for name in names:
         array = getattr(replay_data, name)
-        sums[name] = sum(value.sum() for value in array.values()) if isinstance(array, dict) else array.sum()
+        parts = [value.sum() for value in array.values()] if isinstance(array, dict) else [array.sum()]
+        sums[name] = functools.reduce(operator.add, parts)
     return sums
 
 

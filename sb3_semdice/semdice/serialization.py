@@ -17,7 +17,7 @@ import zipfile
 import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, TypeVar
+from typing import IO, Any, TypeVar, cast
 
 import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -264,7 +264,8 @@ def with_saved_head_count(source: str | io.IOBase, custom_objects: dict[str, Any
         return custom_objects
     start = source.tell() if isinstance(source, io.IOBase) else 0
     try:
-        with zipfile.ZipFile(source) as archive:
+        # SB3 passes a path or a binary file object (its open_path gives io.BufferedIOBase).
+        with zipfile.ZipFile(source if isinstance(source, str) else cast(IO[bytes], source)) as archive:
             policy_kwargs = json_to_data(archive.read("data").decode()).get("policy_kwargs") or {}
             state = th.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
     except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, pickle.UnpicklingError, EOFError):
