@@ -150,7 +150,7 @@ def markdown_table(summary: dict[str, Any]) -> str:
     lines.append(f"| IQM [95 % CI] | expert-normalised | {' | '.join(score_iqms)} | |")
     gaps = [describe_estimate(value["optimality_gap"], 3) for value in scores]
     lines.append(f"| optimality gap [95 % CI] | expert-normalised | {' | '.join(gaps)} | |")
-    areas = [f"{value['normalised_area']:.3f}" for value in aggregates]
+    areas = ["n/a" if value["normalised_area"] is None else f"{value['normalised_area']:.3f}" for value in aggregates]
     lines.append(f"| return / step 0, mean after step 0 | | {' | '.join(areas)} | |")
     return "\n".join(lines)
 

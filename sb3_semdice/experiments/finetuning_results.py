@@ -123,14 +123,18 @@ def block_curves(cache: dict[str, Any], block: dict[str, Any], arm: str) -> list
     ]
 
 
-def normalised_area(curves: list[np.ndarray]) -> float:
+def normalised_area(curves: list[np.ndarray]) -> float | None:
     """
     :param curves: per task, the evaluation returns of each seed, shape (seeds, evaluations)
     :return: the mean over tasks, seeds and the evaluations after step 0 of the return divided by the step-0 return:
         the area under the normalised curve, which a forgetting dip lowers and a gain raises. It compares arms that
-        start from the same actor (the step-0 returns are then equal), as the ablations and the warm-start tuning do
+        start from the same actor (the step-0 returns are then equal), as the ablations and the warm-start tuning do.
+        Runs whose step-0 return is not positive are left out (an untrained jaco arm scores 0, and a ratio to 0 says
+        nothing); ``None`` when none is left
     """
-    return float(np.concatenate([(returns[:, 1:] / returns[:, :1]).ravel() for returns in curves]).mean())
+    started = [returns[returns[:, 0] > 0] for returns in curves]
+    ratios = np.concatenate([(returns[:, 1:] / returns[:, :1]).ravel() for returns in started])
+    return float(ratios.mean()) if ratios.size else None
 
 
 @contextmanager

@@ -91,6 +91,8 @@ def score(curves: dict[str, list[list[float]]]) -> dict[str, float]:
         step 0); ``worst``, the lowest of them (the deepest dip); ``final``, the mean normalised final return
     """
     area = normalised_area([np.array(task) for task in curves.values()])
+    if area is None:
+        raise ValueError("no tuning run has a positive step-0 return: tune on tasks where the pre-trained actor scores")
     after_start = np.array([curve[1:] for task in curves.values() for curve in task])
     return {"score": area, "worst": float(after_start.min()), "final": float(after_start[:, -1].mean())}
 
