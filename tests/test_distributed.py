@@ -179,7 +179,9 @@ def test_processes_merging_into_one_cache_lose_nothing(tmp_path):
 
 def test_relative_to_the_repository():
     assert relative_to(ROOT / "benchmarks" / "x.json", ROOT) == "benchmarks/x.json"
-    assert relative_to("/elsewhere/x.json", ROOT) == "/elsewhere/x.json"
+    outside = ROOT.parent / "elsewhere" / "x.json"
+    assert relative_to(outside, ROOT) == "../elsewhere/x.json"
+    assert not relative_to(outside, ROOT).startswith("/")
 
 
 def _square(value: int, progress: tqdm) -> dict[str, int]:

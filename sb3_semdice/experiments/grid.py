@@ -117,12 +117,16 @@ def merge_json(path: Path, entries: dict[str, Any]) -> dict[str, Any]:
 
 def relative_to(path: Path | str, root: Path) -> str:
     """
-    A path as a JSON records it: relative where it can be, so that the file does not record the machine's folders.
+    A path as a JSON records it: relative to ``root``, so that the file does not record the machine's folders,
+    also when it lies outside ``root`` (then it starts with ``..``).
 
-    :return: ``path`` relative to ``root`` when it lies inside it, else absolute
+    :return: ``path`` relative to ``root``; absolute only where no relative path exists (another drive)
     """
     resolved = Path(path).resolve()
-    return str(resolved.relative_to(root.resolve())) if resolved.is_relative_to(root.resolve()) else str(resolved)
+    try:
+        return Path(os.path.relpath(resolved, root.resolve())).as_posix()
+    except ValueError:
+        return str(resolved)
 
 
 def ray_available() -> bool:
