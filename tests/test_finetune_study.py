@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.colors import to_rgba
 from rliable import library as rly
 from rliable import metrics
 
@@ -24,7 +25,13 @@ from sb3_semdice.experiments import finetuning_results
 from sb3_semdice.experiments import finetuning_runs as runs
 from sb3_semdice.experiments.expert_scores import EXPERT_RETURNS, expert_normalized, expert_return
 from sb3_semdice.experiments.finetuning import FinetuneStudyConfig
-from sb3_semdice.experiments.finetuning_report import describe_checks, plot_profiles, profile_path, report_study
+from sb3_semdice.experiments.finetuning_report import (
+    arm_colours,
+    describe_checks,
+    plot_profiles,
+    profile_path,
+    report_study,
+)
 from sb3_semdice.experiments.finetuning_results import (
     Bootstrap,
     arm_aggregate,
@@ -181,6 +188,13 @@ def test_the_performance_profile_figure_is_written_beside_the_studys(tmp_path):
     assert profile_path(figure) == tmp_path / "study_profile.png"
     plot_profiles({"blocks": {"main": summary}, "config": {"bootstrap": asdict(FEW)}}, profile_path(figure))
     assert profile_path(figure).stat().st_size > 10_000
+
+
+def test_the_arms_of_a_study_get_distinct_colours_wherever_they_stand_among_all_arms():
+    blocks = {"main": {"arms": ["scratch", "warm-anchor", "apt", "cic"]}, "ablations": {"arms": ["warm", "plain"]}}
+    colours = arm_colours({"blocks": blocks})
+    assert set(colours) == {"scratch", "warm-anchor", "apt", "cic", "warm", "plain"}
+    assert len({to_rgba(colour) for colour in colours.values()}) == len(colours)
 
 
 # The arms and the flags.

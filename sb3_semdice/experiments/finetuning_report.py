@@ -160,6 +160,15 @@ def profile_path(figure: Path) -> Path:
     return figure.with_name(f"{figure.stem}_profile{figure.suffix}")
 
 
+def arm_colours(results: dict[str, Any]) -> dict[str, str]:
+    """
+    :return: a colour per arm of the study, the same in every panel and figure of it; distinct for up to ten arms
+        (matplotlib's cycle), however many arms the study could choose from
+    """
+    arms = [arm for arm in ARMS if any(arm in summary["arms"] for summary in results["blocks"].values())]
+    return {arm: f"C{index % 10}" for index, arm in enumerate(arms)}
+
+
 def plot_profiles(results: dict[str, Any], path: Path) -> None:
     """
     One panel per block: each arm's performance profile (rliable's: the fraction of its runs, over tasks x seeds,
@@ -173,7 +182,7 @@ def plot_profiles(results: dict[str, Any], path: Path) -> None:
 
     summaries = results["blocks"]
     fig, axes = plt.subplots(1, len(summaries), figsize=(5.5 * len(summaries), 4.2), squeeze=False)
-    colours = {arm_label(arm): f"C{index}" for index, arm in enumerate(ARMS)}
+    colours = {arm_label(arm): colour for arm, colour in arm_colours(results).items()}
     for ax, (name, summary) in zip(axes[0], summaries.items(), strict=True):
         profiles = {arm_label(arm): profile for arm, profile in summary["profile"]["arms"].items()}
         plot_utils.plot_performance_profiles(
@@ -222,7 +231,7 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(rows, columns, figsize=(3.8 * columns, 3.0 * rows + 0.6), squeeze=False)
     for ax in axes.flat[count:]:
         ax.set_visible(False)
-    colours = {arm: f"C{index}" for index, arm in enumerate(ARMS)}
+    colours = arm_colours(results)
     for ax, ((domain, task), arms) in zip(axes.flat, panels.items(), strict=False):
         for arm, seeds in arms.items():
             seed_runs = [runs[run_key(domain, task, arm, seed)] for seed in seeds]
