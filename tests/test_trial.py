@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC, TD3
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_semdice.finetune import WarmStart, make_finetune_model
 from sb3_semdice.finetune.trial import ActorTrial
@@ -109,6 +110,16 @@ def test_learning_for_less_than_the_trial_is_refused():
 def test_the_trial_needs_a_buffer_that_can_store_cut_tries():
     with pytest.raises(ValueError, match="optimize_memory_usage=False"):
         trial_model(0.5, optimize_memory_usage=True, replay_buffer_kwargs=dict(handle_timeout_termination=False))
+
+
+def test_a_monitor_that_refuses_early_resets_is_refused_before_the_trial():
+    env = Monitor(MoveRightEnv(), allow_early_resets=False)
+    model = make_finetune_model(
+        "sac", env, constant_prior(0.5), warm_start=WarmStart(trial_starts=1, trial_steps=EPISODE), seed=0
+    )
+    with pytest.raises(ValueError, match=r"Monitor\(env, allow_early_resets=True\)"):
+        model.learn(100)
+    assert model.num_timesteps == 0
 
 
 def test_trial_settings_are_checked():

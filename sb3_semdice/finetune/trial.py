@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.type_aliases import RolloutReturn
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
@@ -119,7 +120,19 @@ class TrialMixin:
                     f"learn's {steps} steps leave no room after the warm start's trial "
                     f"(up to {trial_steps} steps): learn for more, or pass smaller WarmStart trial_starts/trial_steps."
                 )
+            self._check_early_resets()
         return total_timesteps, callback
+
+    def _check_early_resets(self) -> None:
+        """Refuse, before any step, an env whose Monitor would refuse the trial's resets between its tries."""
+        env: VecEnv = self.env  # type: ignore[attr-defined]
+        monitored = [index for index, wrapped in enumerate(env.env_is_wrapped(Monitor)) if wrapped]
+        if monitored and not all(env.get_attr("allow_early_resets", indices=monitored)):
+            raise ValueError(
+                "The warm start's trial resets the env between its tries, before an episode may have ended, which "
+                "a Monitor(allow_early_resets=False) refuses: wrap the env with Monitor(env, allow_early_resets=True), "
+                "or pass WarmStart(trial_starts=0)."
+            )
 
     @property
     def in_trial(self) -> bool:
