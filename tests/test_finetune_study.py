@@ -315,8 +315,9 @@ def test_normalised_area_averages_the_returns_after_step_0_over_each_runs_step_0
     stand = np.array([[200.0, 180.0, 220.0], [100.0, 100.0, 100.0]])  # 0.9, 1.1; 1, 1
     walk = np.array([[50.0, 25.0, 50.0]])  # 0.5, 1
     assert normalised_area([stand, walk]) == pytest.approx((0.9 + 1.1 + 1 + 1 + 0.5 + 1) / 6)
-    # A run that starts at 0 (jaco's untrained actor) has no ratio: it is left out, not infinite.
-    reach = np.array([[0.0, 10.0, 20.0], [10.0, 5.0, 10.0]])  # -; 0.5, 1
+    # A run that starts at 0, or below one step's full reward (jaco's untrained actor), has no ratio: it is left
+    # out, not infinite or huge.
+    reach = np.array([[0.0, 10.0, 20.0], [10.0, 5.0, 10.0], [1e-4, 20.0, 30.0]])  # -; 0.5, 1; -
     assert normalised_area([reach]) == pytest.approx(0.75)
     assert normalised_area([np.zeros((2, 3))]) is None
 

@@ -115,6 +115,10 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
     }
 
 
+# URLB's rewards lie in [0, 1] per step: a step-0 return below one step's full reward is no scale to divide by.
+MIN_STEP0_RETURN = 1.0
+
+
 def block_curves(cache: dict[str, Any], block: dict[str, Any], arm: str) -> list[np.ndarray]:
     """:return: per task of the block, the arm's evaluation returns, shape (seeds, evaluations)"""
     return [
@@ -129,10 +133,10 @@ def normalised_area(curves: list[np.ndarray]) -> float | None:
     :return: the mean over tasks, seeds and the evaluations after step 0 of the return divided by the step-0 return:
         the area under the normalised curve, which a forgetting dip lowers and a gain raises. It compares arms that
         start from the same actor (the step-0 returns are then equal), as the ablations and the warm-start tuning do.
-        Runs whose step-0 return is not positive are left out (an untrained jaco arm scores 0, and a ratio to 0 says
-        nothing); ``None`` when none is left
+        Runs whose step-0 return is below ``MIN_STEP0_RETURN`` are left out (an untrained jaco arm scores 0 or a
+        fraction of one step's reward, and a ratio to that says nothing); ``None`` when none is left
     """
-    started = [returns[returns[:, 0] > 0] for returns in curves]
+    started = [returns[returns[:, 0] >= MIN_STEP0_RETURN] for returns in curves]
     ratios = np.concatenate([(returns[:, 1:] / returns[:, :1]).ravel() for returns in started])
     return float(ratios.mean()) if ratios.size else None
 
