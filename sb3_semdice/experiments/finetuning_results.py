@@ -69,6 +69,8 @@ PAYS_FRACTION = 0.75
 # ... and its IQM is this many times scratch's, and on this domain no worse than the warm start's.
 WORTH_IT_FACTOR = 2.0
 WORTH_IT_DOMAIN = "walker"
+# URLB's rewards lie in [0, 1] per step: a step-0 return below one step's full reward is no scale to divide by.
+MIN_STEP0_RETURN = 1.0
 
 
 def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any]:
@@ -113,10 +115,6 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
         "checks": check_goals(summaries["main"]),
         "runs": runs,
     }
-
-
-# URLB's rewards lie in [0, 1] per step: a step-0 return below one step's full reward is no scale to divide by.
-MIN_STEP0_RETURN = 1.0
 
 
 def block_curves(cache: dict[str, Any], block: dict[str, Any], arm: str) -> list[np.ndarray]:
