@@ -423,6 +423,57 @@ def test_anchor_keeps_the_actor_closer_to_the_pretrained_one(semdice):
     assert distance_after_training(100.0) < 0.5 * distance_after_training(0.0)
 
 
+def _critic_preferring(actions_of):
+    """A critic whose Q-networks value an action by minus its squared distance to ``actions_of(observations)``."""
+
+    def critic(observations, actions):
+        value = -((actions - actions_of(observations)) ** 2).sum(dim=-1, keepdim=True)
+        return value, value + 1.0
+
+    return critic
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_q_filter_anchors_exactly_the_states_where_the_critic_prefers_the_pretrained_action(semdice, algo):
+    warm_start = WarmStart(critic_warmup_steps=0, anchor="mean", q_filter=True, anchor_steps=1000)
+    model = _warm_model(semdice, algo, warm_start, learning_rate=1e-2)
+    model.learn(FINETUNE_FAST["learning_starts"] + 40)
+    kept = model.logger.name_to_value["train/anchor_kept_fraction"]
+    assert 0.0 <= kept <= 1.0
+
+    observations = model._replay_observations(64)
+    with th.no_grad():
+        pretrained = model.pretrained_actor(observations, deterministic=True)
+        own = model._greedy_actions(model.actor, observations)
+    assert (own - pretrained).abs().sum(dim=-1).min() > 0
+    model.critic = _critic_preferring(lambda obs: pretrained)
+    assert th.equal(model._anchored_states(observations), th.ones(64))
+    model.critic = _critic_preferring(lambda obs: own)
+    assert th.equal(model._anchored_states(observations), th.zeros(64))
+    # Half the states each way: the mask follows the critic state by state.
+    half = th.cat([pretrained[:32], own[32:]])
+    model.critic = _critic_preferring(lambda obs: half)
+    assert th.equal(model._anchored_states(observations), th.cat([th.ones(32), th.zeros(32)]))
+    assert model.logger.name_to_value["train/anchor_kept_fraction"] == 0.5
+
+
+def test_q_filter_that_anchors_no_state_leaves_the_actor_as_without_an_anchor(semdice):
+    def actor_after_training(warm_start: WarmStart, prefer_own: bool) -> dict:
+        model = _warm_model(semdice, "sac", warm_start, learning_rate=1e-2)
+        if prefer_own:
+            # Every state's own action valued above the pre-trained one: the filter anchors none of them.
+            model._anchored_states = lambda observations: th.zeros(len(observations))
+        model.learn(FINETUNE_FAST["learning_starts"] + 30)
+        return model.actor.state_dict()
+
+    anchored = dict(critic_warmup_steps=0, anchor="mean", anchor_weight=100.0, anchor_steps=1000)
+    filtered = actor_after_training(WarmStart(**anchored, q_filter=True), prefer_own=True)
+    free = actor_after_training(WarmStart(**{**anchored, "anchor": None}), prefer_own=False)
+    held = actor_after_training(WarmStart(**anchored), prefer_own=False)
+    assert all(th.allclose(filtered[key], free[key], atol=1e-6) for key in free)
+    assert not all(th.allclose(held[key], free[key], atol=1e-6) for key in free)
+
+
 @pytest.mark.parametrize("algo, warm_class, base", [("sac", WarmStartSAC, SAC), ("td3", WarmStartTD3, TD3)])
 def test_saved_warm_start_model_loads_with_the_base_class(semdice, tmp_path, algo, warm_class, base):
     model = _warm_model(semdice, algo, WarmStart(critic_warmup_steps=10))
@@ -476,6 +527,8 @@ BAD_WARM_STARTS = {
     "unknown anchor": (dict(anchor="l2"), "anchor must be one of mean, kl or None"),
     "anchor over no updates": (dict(anchor="mean", anchor_steps=0), "anchor_steps must be > 0 with an anchor"),
     "zero ent_coef": (dict(initial_ent_coef=0.0), "initial_ent_coef must be a finite number > 0"),
+    "q-filter without an anchor": (dict(q_filter=True), "q_filter decides where the anchor applies: set anchor="),
+    "q-filter not a bool": (dict(anchor="mean", q_filter=1), "q_filter must be True or False"),
 }
 
 

@@ -102,8 +102,13 @@ def test_cli_warm_start_flags_reach_the_model(semdice_zip, tmp_path, monkeypatch
     argv += ["--eval-episodes", "1", "-params", "learning_starts:50", "batch_size:32"]
     main([*argv, "-f", str(tmp_path / "defaults")])
     main([*argv, "-f", str(tmp_path / "trial"), "--trial-starts", "2", "--trial-steps", "10", "--anchor", "none"])
+    main([*argv, "-f", str(tmp_path / "filtered"), "--anchor", "mean", "--q-filter"])
     # Without flags, WarmStart's own defaults, as make_finetune_model's.
-    assert warm_starts == [WarmStart(), WarmStart(trial_starts=2, trial_steps=10, anchor=None)]
+    assert warm_starts == [
+        WarmStart(),
+        WarmStart(trial_starts=2, trial_steps=10, anchor=None),
+        WarmStart(anchor="mean", q_filter=True),
+    ]
 
 
 def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_path, capsys):
@@ -133,6 +138,7 @@ def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_pat
     [
         (["--anchor-weight", "-1"], "error: WarmStart anchor_weight must be a finite number >= 0, not -1.0."),
         (["--trial-starts", "-1"], "error: WarmStart trial_starts must be an int >= 0, not -1."),
+        (["--q-filter"], "error: WarmStart q_filter decides where the anchor applies: set anchor='mean'"),
         (
             ["--no-warm-start", "--anchor", "kl", "--no-policy-warmup"],
             "error: --no-warm-start turns the warm start off: drop --no-policy-warmup, --anchor, or --no-warm-start.",

@@ -208,6 +208,7 @@ def test_each_ablation_arm_switches_one_element_of_the_warm_arm():
         "warm-match-exploration": replace(default, match_exploration=False),
         "warm-anchor": replace(default, anchor=None),
         "warm+lr-ramp": replace(default, actor_lr_ramp_steps=2000),
+        "warm+q-filter": replace(default, q_filter=True),
     }
     assert study.ABLATION_ARMS == tuple(expected)
     assert {arm: study.arm_warm_start(arm) for arm in study.ABLATION_ARMS} == expected
@@ -226,6 +227,13 @@ def test_a_cached_run_made_with_another_warm_start_is_redone():
     assert not runs.is_done({"walker/stand/warm/seed0": stale}, "walker", "stand", "warm", 0)
     assert not runs.is_done({}, "walker", "stand", "warm", 0)
     assert runs.is_done({"walker/stand/plain/seed0": {"warm_start": None}}, "walker", "stand", "plain", 0)
+    assert not runs.is_done({"walker/stand/plain/seed0": run}, "walker", "stand", "plain", 0)
+    # A run made before WarmStart had q_filter did what q_filter's default does: kept for warm, redone for the arm
+    # that switches it on.
+    before_q_filter = {"warm_start": {key: value for key, value in run["warm_start"].items() if key != "q_filter"}}
+    assert runs.is_done({"walker/stand/warm/seed0": before_q_filter}, "walker", "stand", "warm", 0)
+    filtered = {"walker/stand/warm+q-filter/seed0": before_q_filter}
+    assert not runs.is_done(filtered, "walker", "stand", "warm+q-filter", 0)
 
 
 def test_warm_start_flag_replaces_the_defaults_of_every_warm_arm_and_their_cache_entries():
@@ -302,9 +310,9 @@ def test_blocks_share_runs_and_the_ablation_block_keeps_warm_as_its_reference():
     assert blocks["ablation"]["arms"] == ["warm", *study.ABLATION_ARMS]
     assert blocks["ablation"]["tasks"] == [("walker", "stand"), ("walker", "walk")]
     grid = study.grid_runs(blocks)
-    # Main: 4 arms x 2 tasks x 2 seeds; ablation: 6 arms x 2 tasks, less warm and the default arm (an ablation arm
+    # Main: 4 arms x 2 tasks x 2 seeds; ablation: 7 arms x 2 tasks, less warm and the default arm (an ablation arm
     # too) on walker stand seed 0 (in both).
-    assert len(grid) == len(set(grid)) == 16 + 12 - 2
+    assert len(grid) == len(set(grid)) == 16 + 14 - 2
     assert "ablation" not in study.study_blocks(FinetuneStudyConfig(ablation_arms=[]))
 
 

@@ -119,7 +119,7 @@ def test_the_warm_start_sees_the_actor_it_starts_from(baselines, method):
     _assert_actions(model.actor, pretrained)
     _assert_actions(model.pretrained_actor, pretrained)
     # The anchor's reference is the model's own start: no distance to it yet.
-    assert model._distance_to_pretrained(_observations(), "mean").item() < 1e-10
+    assert model._distance_to_pretrained(_observations(), "mean").max().item() < 1e-10
 
 
 def test_a_cic_skill_is_fixed_where_the_model_is_made(cic, zips):
@@ -154,7 +154,7 @@ def test_td3_gets_the_mean_path(baselines, method, warm_start):
     _assert_actions(model.actor, pretrained)
     _assert_actions(model.actor_target, pretrained)
     if warm_start:
-        assert model._distance_to_pretrained(_observations(), "mean").item() < 1e-10
+        assert model._distance_to_pretrained(_observations(), "mean").max().item() < 1e-10
 
 
 @pytest.mark.parametrize("method", ["apt", "cic"])

@@ -16,9 +16,10 @@ hyperparameters, seed and budget:
   pre-trained with SEMDICE's budget, networks and update rate, or taken from ``pretrained_dir`` beside SEMDICE's
   (``scripts/benchmark_urlb.py --methods semdice apt cic --save-models``): the same hand-off from each pre-training
   method;
-* the ablations ``warm-<element>``: the warm start with one element switched off, and ``warm+lr-ramp`` with the
-  (by default off) actor learning-rate ramp switched on; ``warm-anchor``, the warm start without its anchor, is
-  ``WarmStart``'s defaults and so ``make_finetune_model``'s (``DEFAULT_ARM``).
+* the ablations ``warm-<element>``: the warm start with one element switched off, ``warm+lr-ramp`` with the
+  (by default off) actor learning-rate ramp switched on, and ``warm+q-filter`` with its anchor applied only where the
+  critic prefers the pre-trained actor's action (``WarmStart``'s ``q_filter``); ``warm-anchor``, the warm start
+  without its anchor, is ``WarmStart``'s defaults and so ``make_finetune_model``'s (``DEFAULT_ARM``).
 
 The main block runs ``arms`` on ``tasks`` x ``seeds``; the ablation block runs ``ablation_arms`` beside ``warm``, their
 reference, on ``ablation_tasks`` x ``ablation_seeds``: one grid of runs. The deterministic policy is evaluated before
@@ -52,6 +53,8 @@ HANDOFF_ARMS: dict[str, dict[str, Any] | None] = {
     "warm-match-exploration": {"match_exploration": False},
     "warm-anchor": {"anchor": None},
     "warm+lr-ramp": {"actor_lr_ramp_steps": 2000},
+    # The anchor only where the downstream critic prefers the pre-trained actor's action to the actor's own.
+    "warm+q-filter": {"q_filter": True},
     # The warm start after a trial in which the task's rewards decide between the pre-trained and a fresh actor.
     "trial": {"anchor": "mean", "trial_starts": 8, "trial_steps": 125},
 }

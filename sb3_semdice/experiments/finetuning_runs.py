@@ -17,6 +17,7 @@ import hashlib
 import json
 import shutil
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +53,7 @@ from sb3_semdice.experiments.finetuning import (
 )
 from sb3_semdice.experiments.grid import GridRun, failure_message, load_json, run_grid
 from sb3_semdice.experiments.pretraining import ALGORITHMS, PretrainingSettings, method_config
-from sb3_semdice.finetune import make_finetune_model
+from sb3_semdice.finetune import WarmStart, make_finetune_model
 from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
 
@@ -273,7 +274,13 @@ def is_done(
 ) -> bool:
     """:return: whether the cache holds the run, made with the arm's current warm start (``base``: ``--warm-start``)"""
     run = cache.get(run_key(domain, task, arm, seed))
-    return run is not None and run.get("warm_start") == recorded_warm_start(arm, base)
+    if run is None:
+        return False
+    recorded, current = run.get("warm_start"), recorded_warm_start(arm, base)
+    if recorded is None or current is None:
+        return recorded == current
+    # A field that WarmStart gained after the run was made takes its default, which does what the run did.
+    return {**asdict(WarmStart()), **recorded} == current
 
 
 def run_study(config: FinetuneStudyConfig, runs: list[tuple[str, str, str, int]], folder: Path) -> dict[str, Any]:

@@ -54,7 +54,7 @@ _HAND_OFFS = {"no_warm_start": "turns the warm start off", "expansion": "replace
 # The warm start's element flags, by their dest: a WarmStart field, or "no_" and a field that the flag switches off.
 _ELEMENT_DESTS = (
     "no_policy_warmup", "critic_warmup_steps", "no_match_exploration", "initial_ent_coef", "anchor", "anchor_weight",
-    "anchor_steps", "actor_lr_ramp_steps", "trial_starts", "trial_steps",
+    "q_filter", "anchor_steps", "actor_lr_ramp_steps", "trial_starts", "trial_steps",
 )  # fmt: skip
 # How the CLIs name policy expansion when they print the model they built.
 EXPANSION_HAND_OFF = "policy expansion (the critic chooses between the pre-trained actor and a fresh one)"
@@ -97,6 +97,11 @@ def add_warm_start_arguments(parser: argparse.ArgumentParser) -> None:
         "--anchor", choices=[*ANCHORS, "none"], help="penalty for moving away from the pre-trained actor"
     )
     group.add_argument("--anchor-weight", type=float, help="the anchor's weight at the first actor update")
+    group.add_argument(
+        "--q-filter",
+        action="store_true",
+        help="apply the anchor only where the critic values the pre-trained actor's action above the actor's own",
+    )
     group.add_argument("--anchor-steps", type=int, help="actor updates over which the anchor's weight decays to 0")
     group.add_argument("--actor-lr-ramp-steps", type=int, help="actor updates over which its learning rate ramps up")
     group.add_argument(

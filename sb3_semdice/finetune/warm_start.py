@@ -55,6 +55,10 @@ class WarmStart:
         ``"mean"`` (squared distance of the squashed means), ``"kl"`` (SAC only: KL(pre-trained || actor)
         of the Gaussians, which tanh leaves unchanged) or ``None`` (the default)
     :param anchor_weight: the penalty's weight at the first actor update after the critic warm-up
+    :param q_filter: apply the anchor only on the replay states where the critic values the pre-trained actor's
+        deterministic action above the actor's own (the minimum over the critic's Q-networks; Nair et al., 2018's
+        Q-filter), so that it holds the actor where the task's critic agrees with the pre-trained one and lets go
+        where it does not. Logs the fraction of anchored states as ``train/anchor_kept_fraction``
     :param anchor_steps: the weight decays linearly to 0 over this many actor updates; by default more than the
         fine-tuning study's 6 000 actor updates, as the pre-trained walker forgot once the weight reached 0
     :param actor_lr_ramp_steps: the actor's learning rate rises linearly from 1 / this to its full value
@@ -74,13 +78,14 @@ class WarmStart:
     initial_ent_coef: float = 0.01
     anchor: str | None = None
     anchor_weight: float = 5.0
+    q_filter: bool = False
     anchor_steps: int = 20_000
     actor_lr_ramp_steps: int = 0
     trial_starts: int = 0
     trial_steps: int = 125
 
     def __post_init__(self) -> None:
-        for name in ("policy_warmup", "match_exploration"):
+        for name in ("policy_warmup", "match_exploration", "q_filter"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"WarmStart {name} must be True or False, not {getattr(self, name)!r}.")
         for name in ("critic_warmup_steps", "anchor_steps", "actor_lr_ramp_steps", "trial_starts"):
@@ -93,6 +98,10 @@ class WarmStart:
             raise ValueError(f"WarmStart anchor_weight must be a finite number >= 0, not {self.anchor_weight!r}.")
         if self.anchor is not None and self.anchor_weight > 0 and self.anchor_steps == 0:
             raise ValueError("WarmStart anchor_steps must be > 0 with an anchor: the weight decays to 0 over them.")
+        if self.q_filter and self.anchor is None:
+            raise ValueError(
+                "WarmStart q_filter decides where the anchor applies: set anchor='mean', or q_filter=False."
+            )
         if not is_int(self.trial_steps) or self.trial_steps < 1:
             raise ValueError(f"WarmStart trial_steps must be an int >= 1, not {self.trial_steps!r}.")
         if not isinstance(self.initial_ent_coef, (int, float)) or not 0 < self.initial_ent_coef < float("inf"):
@@ -127,6 +136,7 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
 
     # Set by WarmStartSAC / WarmStartTD3; declared for the type checker.
     actor: Any
+    critic: Any
     replay_buffer: Any
     logger: Any
     device: th.device
@@ -267,11 +277,37 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
         weight = self.warm_start.anchor_weight_at(update)
         observations = self._replay_observations(self.batch_size)
         with th.set_grad_enabled(weight > 0):
-            distance = self._distance_to_pretrained(observations, self.warm_start.anchor or "mean")
+            distances = self._distance_to_pretrained(observations, self.warm_start.anchor or "mean")
             if weight > 0:
-                (weight * distance).backward()
+                (weight * (distances * self._anchored_states(observations)).mean()).backward()
         self.logger.record("train/anchor_weight", weight)
-        self.logger.record("train/anchor_distance", distance.item())
+        self.logger.record("train/anchor_distance", distances.mean().item())
+
+    def _anchored_states(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """
+        :return: 1 on the states where the anchor applies, else 0: all of them, or with ``q_filter`` those where
+            the critic values the pre-trained actor's action above the actor's own
+        """
+        if not self.warm_start.q_filter:  # type: ignore[union-attr]
+            return th.ones((), device=self.device)
+        with th.no_grad():
+            # The pre-trained actor is a stochastic one (SEMDICE's, APT's or CIC's) whatever the algorithm.
+            pretrained_actions = self.pretrained_actor(observations, deterministic=True)  # type: ignore[misc]
+            pretrained = self._q_value(observations, pretrained_actions)
+            own = self._q_value(observations, self._greedy_actions(self.actor, observations))
+        anchored = (pretrained > own).float()
+        self.logger.record("train/anchor_kept_fraction", anchored.mean().item())
+        return anchored
+
+    def _q_value(self, observations: th.Tensor | dict[str, th.Tensor], actions: th.Tensor) -> th.Tensor:
+        return th.cat(self.critic(observations, actions), dim=1).min(dim=1).values
+
+    def _fresh_actions(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        return self._greedy_actions(self._fresh_actor, observations)
+
+    def _greedy_actions(self, actor: Any, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """:return: the actor's (the model's own or its fresh one's) deterministic actions, in [-1, 1]"""
+        raise NotImplementedError
 
     def _replay_observations(self, n: int) -> th.Tensor | dict[str, th.Tensor]:
         return self.replay_buffer.sample(n, env=self._vec_normalize_env).observations
@@ -280,6 +316,7 @@ class _WarmStartMixin(TrialMixin, AtomicSave):
         raise NotImplementedError
 
     def _distance_to_pretrained(self, observations: th.Tensor | dict[str, th.Tensor], kind: str) -> th.Tensor:
+        """:return: the actor's distance (``kind``: an anchor) to the pre-trained actor on each of the states"""
         raise NotImplementedError
 
 
@@ -331,8 +368,8 @@ class WarmStartSAC(_WarmStartMixin, SAC):
                 self.ent_coef_optimizer = optimizer
                 del self.ent_coef_tensor
 
-    def _fresh_actions(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
-        return self._fresh_actor(observations, deterministic=True)
+    def _greedy_actions(self, actor: Any, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        return actor(observations, deterministic=True)
 
     def _match_exploration(self, observations: th.Tensor | dict[str, th.Tensor]) -> None:
         with th.no_grad():
@@ -357,8 +394,8 @@ class WarmStartSAC(_WarmStartMixin, SAC):
             # KL(N(m0, s0) || N(m, s)) per dimension; tanh, a bijection, leaves it unchanged.
             kl = log_std - reference_log_std
             kl = kl + (th.exp(2 * reference_log_std) + (reference_mean - mean) ** 2) / (2 * th.exp(2 * log_std)) - 0.5
-            return kl.sum(dim=-1).mean()
-        return ((th.tanh(mean) - th.tanh(reference_mean)) ** 2).sum(dim=-1).mean()
+            return kl.sum(dim=-1)
+        return ((th.tanh(mean) - th.tanh(reference_mean)) ** 2).sum(dim=-1)
 
 
 class WarmStartTD3(_WarmStartMixin, TD3):
@@ -385,8 +422,8 @@ class WarmStartTD3(_WarmStartMixin, TD3):
                 f"WarmStart anchor='kl' needs a stochastic actor, not {type(self).__name__}'s: use anchor='mean'."
             )
 
-    def _fresh_actions(self, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
-        return self._fresh_actor(observations)
+    def _greedy_actions(self, actor: Any, observations: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        return actor(observations)
 
     def _drop_pretrained(self) -> None:
         super()._drop_pretrained()
@@ -405,7 +442,7 @@ class WarmStartTD3(_WarmStartMixin, TD3):
     def _distance_to_pretrained(self, observations: th.Tensor | dict[str, th.Tensor], kind: str) -> th.Tensor:
         with th.no_grad():
             reference_mean, _, _ = self.pretrained_actor.get_action_dist_params(observations)  # type: ignore[union-attr]
-        return ((self.actor(observations) - th.tanh(reference_mean)) ** 2).sum(dim=-1).mean()
+        return ((self.actor(observations) - th.tanh(reference_mean)) ** 2).sum(dim=-1)
 
 
 class WarmStartDDPG(WarmStartTD3, DDPG):
