@@ -28,6 +28,11 @@ PRETRAINED, FRESH = 0, 1
 ACTOR_NAMES = ("pretrained", "fresh")
 
 
+def most_trial_steps(starts: int, steps: int, n_envs: int) -> int:
+    """:return: the most env steps a trial takes (each env's step counted): two tries from each start state"""
+    return 2 * starts * steps * n_envs
+
+
 @dataclass
 class ActorTrial:
     """
@@ -54,7 +59,7 @@ class ActorTrial:
     @property
     def total_steps(self) -> int:
         """The most env steps the trial takes (each env's step counted)."""
-        return 2 * self.starts * self.steps * self.n_envs
+        return most_trial_steps(self.starts, self.steps, self.n_envs)
 
     def start_seed(self, start: int) -> int:
         """:return: the seed that puts the environments into the start states of ``start``"""
@@ -113,7 +118,7 @@ class TrialMixin:
         total_timesteps, callback = super()._setup_learn(total_timesteps, *args, **kwargs)  # type: ignore[misc]
         if self.in_trial:
             assert self.warm_start is not None
-            trial_steps = 2 * self.warm_start.trial_starts * self.warm_start.trial_steps * self.n_envs  # type: ignore[attr-defined]
+            trial_steps = most_trial_steps(self.warm_start.trial_starts, self.warm_start.trial_steps, self.n_envs)  # type: ignore[attr-defined]
             steps = total_timesteps - self.num_timesteps  # type: ignore[attr-defined]
             if steps < trial_steps:
                 raise ValueError(
