@@ -234,6 +234,39 @@ def test_grid_retries_once_then_reports(workers, tmp_path, request, capsys):
     assert "broken failed (attempt 2 of 2, giving up)" in out and "this run always fails" in out
 
 
+def _read_square(cache: Path, key: str, progress: tqdm) -> dict[str, int]:
+    return {"plus_one": load_json(cache)[key]["square"] + 1}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_run_waits_on_its_runs_and_fails_unrun_with_them(workers, tmp_path, request, capsys):
+    if workers > 1:
+        request.getfixturevalue("local_ray")
+    cache = tmp_path / "runs.json"
+    runs = [
+        GridRun("broken", "broken", _always_fail, ()),
+        GridRun("square/4", "square 4", _square, (4,)),
+        GridRun("needs broken", "needs broken", _square, (1,), after=("broken",)),
+        GridRun("needs that", "needs that", _square, (1,), after=("needs broken",)),
+        # It reads what the run it waits on wrote: it must not start before that run has finished.
+        GridRun("reads square", "reads square", _read_square, (cache, "square/4"), after=("square/4",)),
+    ]
+    with tqdm(total=5, file=io.StringIO()) as progress:
+        failed = run_grid(runs, cache, progress, workers=workers)
+        assert progress.n == 5
+    assert [run.key for run in failed] == ["broken", "needs broken", "needs that"]
+    assert load_json(cache) == {"square/4": load_json(cache)["square/4"], "reads square": {"plus_one": 17}}
+    out = capsys.readouterr().out
+    assert "needs broken is not run: broken failed." in out and "needs that is not run: needs broken failed." in out
+
+
+def test_a_run_may_wait_only_on_an_earlier_run(tmp_path):
+    runs = [GridRun("b", "b", _square, (2,), after=("a",)), GridRun("a", "a", _square, (1,))]
+    with pytest.raises(ValueError, match="b waits on a, which no earlier run of the grid has as its key"):
+        run_grid(runs, tmp_path / "runs.json", tqdm(disable=True))
+    assert not (tmp_path / "runs.json").exists()
+
+
 def test_grid_refuses_bad_workers_and_ray_it_lacks(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="workers must be a positive integer"):
         run_grid([], tmp_path / "runs.json", tqdm(disable=True), workers=0)

@@ -138,7 +138,8 @@ def test_cli_prints_the_settings_of_the_hyperparameter_file(semdice_zip, tmp_pat
     [
         (["--anchor-weight", "-1"], "error: WarmStart anchor_weight must be a finite number >= 0, not -1.0."),
         (["--trial-starts", "-1"], "error: WarmStart trial_starts must be an int >= 0, not -1."),
-        (["--q-filter"], "error: WarmStart q_filter decides where the anchor applies: set anchor='mean'"),
+        (["--q-filter"], "error: --q-filter decides where the anchor applies, and this hand-off has none"),
+        (["--anchor", "none", "--q-filter"], "error: --q-filter decides where the anchor applies, and this hand-off"),
         (
             ["--no-warm-start", "--anchor", "kl", "--no-policy-warmup"],
             "error: --no-warm-start turns the warm start off: drop --no-policy-warmup, --anchor, or --no-warm-start.",

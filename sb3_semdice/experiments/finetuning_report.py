@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_semdice.experiments.finetuning import ARMS, SCRATCH, WARM, arm_label, run_key
+from sb3_semdice.experiments.finetuning import ARMS, METHOD_NAMES, SCRATCH, WARM, arm_label, arm_method, run_key
 from sb3_semdice.experiments.finetuning_results import WORTH_IT_FACTOR
 from sb3_semdice.experiments.grid import save_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
@@ -258,8 +258,15 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
     episodes = ", ".join(
         f"{domain} {config['eval_episodes'][domain]}" for domain in dict.fromkeys(d for d, _ in panels)
     )
+    methods = dict.fromkeys(
+        METHOD_NAMES.get(method, "SEMDICE")
+        for summary in summaries.values()
+        for arm in summary["arms"]
+        if (method := arm_method(arm))
+    )
     fig.suptitle(
-        f"SAC fine-tuning after {config['pretrain_steps']:,} reward-free SEMDICE steps: tasks mean ± std over seeds, "
+        f"SAC fine-tuning after {config['pretrain_steps']:,} reward-free steps of {' / '.join(methods) or 'no'} "
+        "pre-training: tasks mean ± std over seeds, "
         f"IQM with a bootstrap {config['bootstrap']['confidence']:.0%} band\n"
         f"deterministic policy, episodes per evaluation: {episodes}",
         fontsize="medium",

@@ -285,8 +285,9 @@ def is_done(
 
 def run_study(config: FinetuneStudyConfig, runs: list[tuple[str, str, str, int]], folder: Path) -> dict[str, Any]:
     """
-    Do every run the cache does not hold yet, under one progress bar counting env steps: first the
-    pre-training and the from-scratch runs, then the fine-tuning runs whose pre-trained model exists.
+    Do every run the cache does not hold yet, under one progress bar counting env steps: the pre-training first,
+    then the from-scratch runs, and each fine-tuning run as soon as its pre-trained model exists (it fails, unrun,
+    with that model's pre-training).
 
     :return: the cache's runs
     """
@@ -305,27 +306,25 @@ def run_study(config: FinetuneStudyConfig, runs: list[tuple[str, str, str, int]]
         for domain, seed, method in sorted(models)
         if not pretrained_path(folder, domain, seed, method).exists()
     }
-    finetuning = {
-        (domain, task, arm, seed): GridRun(
+
+    def finetuning(domain: str, task: str, arm: str, seed: int) -> GridRun:
+        method = arm_method(arm)
+        model = None if method is None else pretraining.get((domain, seed, method))
+        return GridRun(
             run_key(domain, task, arm, seed),
             f"{arm_label(arm)} on {domain} {task}, seed {seed}",
             finetune,
             (domain, task, arm, seed, config, folder),
             config.finetune_steps,
+            after=() if model is None else (model.key,),
         )
-        for domain, task, arm, seed in pending
-    }
-    scratch = [run for (_, _, arm, _), run in finetuning.items() if arm == SCRATCH]
+
+    # The from-scratch runs need no model: they keep the workers busy while the last models are pre-trained.
+    ordered = sorted(pending, key=lambda run: run[2] != SCRATCH)
+    grid = [*pretraining.values(), *(finetuning(*run) for run in ordered)]
     total = len(pretraining) * config.pretrain_steps + len(pending) * config.finetune_steps
     with tqdm(total=total, desc="finetune study", unit="step", unit_scale=True) as progress:
-        failed = run_grid([*pretraining.values(), *scratch], cache_path, progress, config.workers, config.ray_address)
-        failed_keys = {run.key for run in failed}
-        not_pretrained = {model for model, run in pretraining.items() if run.key in failed_keys}
-        from_models = [((d, s, arm_method(arm)), run) for (d, _, arm, s), run in finetuning.items() if arm != SCRATCH]
-        # A fine-tuning run whose pre-training failed fails with it.
-        failed += [run for model, run in from_models if model in not_pretrained]
-        ready = [run for model, run in from_models if model not in not_pretrained]
-        failed += run_grid(ready, cache_path, progress, config.workers, config.ray_address)
+        failed = run_grid(grid, cache_path, progress, config.workers, config.ray_address)
     if failed:
         raise SystemExit(failure_message(failed))
     return load_json(cache_path)

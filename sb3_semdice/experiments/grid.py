@@ -7,8 +7,9 @@ or as Ray tasks, with every finished run merged at once into a JSON cache that s
   Ray of ``workers`` CPUs started for the grid, on the cluster at ``ray_address``, or on the Ray that
   the caller already initialised. Workers return their results; only this process writes the cache.
 
-Either way a run that raises is retried once (unless it raises :class:`PermanentRunError`) and, if it fails
-again, reported while the rest of the grid goes on; an interrupted grid loses only its unfinished runs, and a
+Either way a run starts as soon as the runs it waits on (:attr:`GridRun.after`) have finished, and a run that
+raises is retried once (unless it raises :class:`PermanentRunError`) and, if it fails again, reported while the rest
+of the grid goes on, less the runs that wait on it; an interrupted grid loses only its unfinished runs, and a
 cache found corrupt when a run is merged in loses nothing (:func:`merge_json`). One progress bar counts the grid's
 steps.
 """
@@ -51,6 +52,8 @@ class GridRun:
         must be picklable (a module-level function) and ``progress`` is a disabled bar.
     :param args: the positional arguments of ``function``; the progress bar comes after them
     :param steps: the progress it counts for (e.g. its env steps)
+    :param after: the keys of earlier runs of the grid whose results it needs (e.g. the pre-training of the model
+        it fine-tunes): it starts once they have finished, and fails, unrun, with any of them
     """
 
     key: str
@@ -58,6 +61,7 @@ class GridRun:
     function: Callable[..., Any]
     args: tuple[Any, ...]
     steps: int = 1
+    after: tuple[str, ...] = ()
 
 
 class CorruptJSONError(ValueError):
@@ -185,17 +189,37 @@ def run_grid(
     """
     Do every run, merging each result into ``cache`` under its key as soon as it finishes.
 
-    :param runs: the runs to do (those the cache lacks), in any order: they may run at the same time
+    :param runs: the runs to do (those the cache lacks), each after the runs it waits on; the others may run at the
+        same time, started in this order
     :param cache: the JSON cache of finished runs, shared with other processes
     :param progress: the grid's progress bar; each finished run advances it to account for exactly its ``steps``
     :param workers: CPUs of a local Ray started for the grid; 1 runs serially
     :param ray_address: a Ray cluster to run on instead (e.g. ``"auto"`` or ``"ray://HEAD:10001"``)
-    :return: the runs that failed every attempt (each failure's traceback is written above the bar)
+    :return: the runs that failed every attempt (each failure's traceback is written above the bar), and those that
+        waited on one of them
+    :raises ValueError: for a run that waits on a key no earlier run has
     """
+    _check_order(runs)
     if check_backend(workers, ray_address):
         with _ray_session(workers, ray_address) as ray:
             return _run_on_ray(ray, runs, cache, progress)
     return _run_serially(runs, cache, progress)
+
+
+def _check_order(runs: Sequence[GridRun]) -> None:
+    earlier: set[str] = set()
+    for run in runs:
+        if unknown := sorted(set(run.after) - earlier):
+            raise ValueError(
+                f"{run.name} waits on {', '.join(unknown)}, which no earlier run of the grid has as its key: put "
+                "the runs it needs before it."
+            )
+        earlier.add(run.key)
+
+
+def _skip(progress: tqdm, run: GridRun, failed: set[str]) -> None:
+    needed = ", ".join(key for key in run.after if key in failed)
+    progress.write(f"{run.name} is not run: {needed} failed.")
 
 
 def _gives_up(error: BaseException, attempt: int) -> bool:
@@ -209,9 +233,15 @@ def _report(progress: tqdm, run: GridRun, attempt: int, gives_up: bool, error: s
 
 
 def _run_serially(runs: Sequence[GridRun], cache: Path, progress: tqdm) -> list[GridRun]:
-    failed = []
+    failed: list[GridRun] = []
     for run in runs:
         start = progress.n
+        failed_keys = {failure.key for failure in failed}
+        if failed_keys.intersection(run.after):
+            _skip(progress, run, failed_keys)
+            failed.append(run)
+            progress.update(run.steps)
+            continue
         for attempt in range(1, ATTEMPTS + 1):
             progress.set_postfix_str(run.name)
             try:
@@ -238,14 +268,29 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
     task = ray.remote(num_cpus=1, max_retries=0)(_call)
     attempts = dict.fromkeys(range(len(runs)), 0)
     in_flight: dict[Any, int] = {}
+    waiting = list(range(len(runs)))
+    finished: set[str] = set()
+    failed: list[GridRun] = []
 
     def submit(index: int) -> None:
         attempts[index] += 1
         in_flight[task.remote(runs[index].function, runs[index].args)] = index
 
-    for index in range(len(runs)):
-        submit(index)
-    failed = []
+    def submit_ready() -> None:
+        failed_keys = {run.key for run in failed}
+        for index in list(waiting):
+            run = runs[index]
+            if failed_keys.intersection(run.after):
+                waiting.remove(index)
+                _skip(progress, run, failed_keys)
+                failed.append(run)
+                progress.update(run.steps)
+                failed_keys.add(run.key)
+            elif finished.issuperset(run.after):
+                waiting.remove(index)
+                submit(index)
+
+    submit_ready()
     while in_flight:
         (done,), _ = ray.wait(list(in_flight), num_returns=1)
         index = in_flight.pop(done)
@@ -261,8 +306,10 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
             failed.append(run)
         else:
             merge_json(cache, {run.key: result})
+            finished.add(run.key)
             progress.set_postfix_str(run.name)
         progress.update(run.steps)
+        submit_ready()
     return failed
 
 

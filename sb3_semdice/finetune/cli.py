@@ -145,6 +145,11 @@ def warm_start_from_args(args: argparse.Namespace) -> WarmStart | None:
         else:
             value = getattr(args, dest)
             fields[dest] = None if dest == "anchor" and value == "none" else value
+    if fields.get("q_filter") and fields.get("anchor", WarmStart.anchor) is None:
+        raise ValueError(
+            "--q-filter decides where the anchor applies, and this hand-off has none: add --anchor mean, or drop "
+            "--q-filter."
+        )
     return WarmStart(**fields)
 
 
