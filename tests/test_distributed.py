@@ -211,10 +211,15 @@ def local_ray() -> Iterator[None]:
     ray.shutdown()
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_grid_retries_once_then_reports(workers, tmp_path, request, capsys):
-    if workers > 1:
+@pytest.fixture(params=[1, 2], ids=["serial", "ray"])
+def workers(request) -> int:
+    """The grid's workers: 1 runs serially, 2 on the module's local Ray."""
+    if request.param > 1:
         request.getfixturevalue("local_ray")
+    return request.param
+
+
+def test_grid_retries_once_then_reports(workers, tmp_path, capsys):
     cache = tmp_path / "runs.json"
     runs = [
         GridRun("square/3", "square 3", _square, (3,)),
@@ -238,10 +243,7 @@ def _read_square(cache: Path, key: str, progress: tqdm) -> dict[str, int]:
     return {"plus_one": load_json(cache)[key]["square"] + 1}
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_a_run_waits_on_its_runs_and_fails_unrun_with_them(workers, tmp_path, request, capsys):
-    if workers > 1:
-        request.getfixturevalue("local_ray")
+def test_a_run_waits_on_its_runs_and_fails_unrun_with_them(workers, tmp_path, capsys):
     cache = tmp_path / "runs.json"
     runs = [
         GridRun("broken", "broken", _always_fail, ()),
