@@ -110,9 +110,10 @@ def postgres_url() -> Iterator[str]:
 
 
 def readme_postgres_commands(url: str) -> tuple[list[str], list[str]]:
-    """:return: the README's two commands of tuning on a shared PostgreSQL (create the study, run a worker),
+    """:return: the documented two commands of tuning on a shared PostgreSQL (create the study, run a worker),
     on the database at ``url``"""
-    lines = [line for line in (ROOT / "README.md").read_text().splitlines() if "--storage postgresql" in line]
+    guide = (ROOT / "docs" / "guide" / "zoo.rst").read_text()
+    lines = [line.strip() for line in guide.splitlines() if "--storage postgresql" in line]
     commands = [shlex.split(line) for line in lines]
     assert [command[:2] for command in commands] == [["optuna", "create-study"], ["semdice-zoo", "train"]], lines
     for command in commands:

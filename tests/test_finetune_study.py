@@ -217,7 +217,8 @@ def test_each_ablation_arm_switches_one_element_of_the_warm_arm():
     assert study.arm_warm_start(study.DEFAULT_ARM) == WarmStart()
     assert study.arm_warm_start("plain") is None and study.arm_warm_start("scratch") is None
     assert study.arm_label("warm-anchor") == "warm start without anchor"
-    assert study.arm_label("warm+lr-ramp") == "warm start with lr ramp"
+    assert study.arm_label("warm+lr-ramp") == "warm start with an actor learning-rate ramp"
+    assert study.arm_label("warm+q-filter") == "warm start with the Q-filter"
 
 
 def test_a_cached_run_made_with_another_warm_start_is_redone():
