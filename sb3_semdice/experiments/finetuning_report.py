@@ -202,7 +202,8 @@ def plot_profiles(results: dict[str, Any], path: Path) -> None:
         ax.legend(fontsize="small")
     confidence = results["config"]["bootstrap"]["confidence"]
     fig.suptitle(
-        f"Performance profiles: return / URLB's expert return, stratified bootstrap {confidence:.0%} bands",
+        # Two lines: one line is wider than a one-block figure.
+        f"Performance profiles: return / URLB's expert return,\nstratified bootstrap {confidence:.0%} bands",
         fontsize="medium",
     )
     fig.tight_layout()
