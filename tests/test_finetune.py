@@ -26,6 +26,7 @@ from sb3_semdice.finetune import (
     make_finetune_model,
 )
 from tests.helpers import FINETUNE_FAST, SMALL_ARCH, pretrained_semdice, small
+from tests.test_expansion import MoveRightEnv, constant_prior
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -472,6 +473,27 @@ def test_q_filter_that_anchors_no_state_leaves_the_actor_as_without_an_anchor(se
     held = actor_after_training(WarmStart(**anchored), prefer_own=False)
     assert all(th.allclose(filtered[key], free[key], atol=1e-6) for key in free)
     assert not all(th.allclose(held[key], free[key], atol=1e-6) for key in free)
+
+
+@pytest.mark.parametrize("prior_action", [0.95, -0.95], ids=["good prior", "bad prior"])
+def test_the_default_hand_off_keeps_a_good_prior_and_overrules_a_bad_one(prior_action):
+    # A prior that pushes right earns the most on MoveRightEnv, one that pushes left the least.
+    model = make_finetune_model(
+        "sac",
+        MoveRightEnv(),
+        constant_prior(prior_action),
+        learning_starts=100,
+        batch_size=64,
+        learning_rate=3e-3,
+        seed=0,
+    )
+    assert model.warm_start == WarmStart()
+    states = np.linspace(-1, 1, 9, dtype=np.float32).reshape(-1, 1)
+    # Through the critic's warm-up the actor is the prior; within 1 200 updates after it, it pushes right either way.
+    model.learn(model.warm_start.critic_warmup_steps)
+    np.testing.assert_allclose(model.predict(states, deterministic=True)[0], prior_action, atol=0.05)
+    model.learn(1_200, reset_num_timesteps=False)
+    assert (model.predict(states, deterministic=True)[0] > 0.5).all()
 
 
 @pytest.mark.parametrize("algo, warm_class, base", [("sac", WarmStartSAC, SAC), ("td3", WarmStartTD3, TD3)])
