@@ -115,3 +115,35 @@ def pretrained_semdice() -> SEMDICE:
     """A SEMDICE model on Pendulum-v1, trained a little, so that its networks are no longer at their initialisation."""
     model = SEMDICE("MlpPolicy", "Pendulum-v1", policy_kwargs=small(state_net_arch=[32]), seed=0, **FINETUNE_FAST)
     return model.learn(200)
+
+
+class MoveRightEnv(gym.Env):
+    """A point on a line that earns its action as reward: pushing right (+1) is best, pushing left (-1) worst."""
+
+    def __init__(self) -> None:
+        self.observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.position = np.zeros(1, dtype=np.float32)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.position = self.np_random.uniform(-0.5, 0.5, 1).astype(np.float32)
+        self.t = 0
+        return self.position.copy(), {}
+
+    def step(self, action):
+        self.t += 1
+        self.position = np.clip(self.position + 0.05 * action, -1.0, 1.0).astype(np.float32)
+        return self.position.copy(), float(action[0]), False, self.t >= 20, {}
+
+
+def constant_prior(action: float) -> SEMDICE:
+    """A SEMDICE model whose actor's mean action is ``action`` in every state."""
+    semdice = SEMDICE("MlpPolicy", MoveRightEnv(), policy_kwargs=dict(net_arch=[16], state_net_arch=[16]), seed=0)
+    with th.no_grad():
+        for parameter in semdice.actor.latent_pi.parameters():
+            parameter.zero_()
+        semdice.actor.mu.weight.zero_()
+        semdice.actor.mu.bias.fill_(float(np.arctanh(action)))
+    return semdice

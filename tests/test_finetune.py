@@ -25,8 +25,7 @@ from sb3_semdice.finetune import (
     main,
     make_finetune_model,
 )
-from tests.helpers import FINETUNE_FAST, SMALL_ARCH, pretrained_semdice, small
-from tests.test_expansion import MoveRightEnv, constant_prior
+from tests.helpers import FINETUNE_FAST, SMALL_ARCH, MoveRightEnv, constant_prior, pretrained_semdice, small
 
 
 @pytest.fixture(scope="module", autouse=True)

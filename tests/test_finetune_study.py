@@ -216,7 +216,8 @@ def test_each_ablation_arm_switches_one_element_of_the_warm_arm():
     # Without its anchor, the warm start is WarmStart's defaults: make_finetune_model's, the default arm.
     assert study.arm_warm_start(study.DEFAULT_ARM) == WarmStart()
     assert study.arm_warm_start("plain") is None and study.arm_warm_start("scratch") is None
-    assert study.arm_label("warm-anchor") == "warm start without anchor"
+    assert study.arm_label("warm-anchor") == "SEMDICE, default hand-off"
+    assert study.arm_label("warm-critic-warmup") == "warm start without critic warm-up"
     assert study.arm_label("warm+lr-ramp") == "warm start with an actor learning-rate ramp"
     assert study.arm_label("warm+q-filter") == "warm start with the Q-filter"
 
@@ -536,9 +537,9 @@ def test_study_runs_every_arm_reports_and_resumes(tmp_path, pretrained_dir, monk
     assert (tmp_path / "study_profile.png").stat().st_size > 10_000
 
     out = capsys.readouterr().out
-    header = "| domain | task | SAC from scratch | plain hand-off | warm start | warm start without anchor |"
+    header = "| domain | task | SAC from scratch | plain hand-off | warm start | SEMDICE, default hand-off |"
     assert header + " step 0: scratch / plain / warm / warm-anchor |" in out
-    assert "| IQM [95 % CI] | 1 tasks x 1 seeds |" in out and "warm start without anchor" in out
+    assert "| IQM [95 % CI] | 1 tasks x 1 seeds |" in out and "SEMDICE, default hand-off" in out
     assert (
         "| IQM [95 % CI] | expert-normalised | " in out and "| optimality gap [95 % CI] | expert-normalised | " in out
     )

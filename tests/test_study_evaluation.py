@@ -8,7 +8,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_semdice.experiments.callbacks import FixedStartsEvaluation, evaluate_from_fixed_starts
 from sb3_semdice.finetune import WarmStart, make_finetune_model
-from tests.test_expansion import MoveRightEnv, constant_prior
+from tests.helpers import MoveRightEnv, constant_prior
 
 
 def test_an_unchanged_policy_scores_the_same_from_the_same_start_states():

@@ -10,7 +10,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_semdice.finetune import WarmStart, make_finetune_model
 from sb3_semdice.finetune.trial import ActorTrial
-from tests.test_expansion import MoveRightEnv, constant_prior
+from tests.helpers import MoveRightEnv, constant_prior
 
 EPISODE = 20  # MoveRightEnv's time limit
 

@@ -71,7 +71,13 @@ METHOD_NAMES = {"apt": "APT", "cic": "CIC"}
 ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS, *METHOD_ARMS)
 WARM = "warm"
 # How labels name the warm start's elements whose arm names do not read as words.
-WARM_ELEMENT_LABELS = {"q-filter": "the Q-filter", "lr-ramp": "an actor learning-rate ramp"}
+WARM_ELEMENT_LABELS = {
+    "q-filter": "the Q-filter",
+    "lr-ramp": "an actor learning-rate ramp",
+    "policy-warmup": "policy warm-up",
+    "critic-warmup": "critic warm-up",
+    "match-exploration": "matched exploration",
+}
 ABLATION_ARMS = tuple(arm for arm in HANDOFF_ARMS if arm.startswith((f"{WARM}-", f"{WARM}+")))
 # The arm that make_finetune_model's defaults build: WarmStart's defaults, chosen by docs/benchmarks/handoff.rst's rule.
 DEFAULT_ARM = "warm-anchor"
@@ -213,6 +219,9 @@ def arm_label(arm: str) -> str:
         return "policy expansion" + (" (the learner starts as the prior)" if EXPANSION_ARMS[arm] else "")
     if arm in METHOD_ARMS:
         return f"{METHOD_NAMES[METHOD_ARMS[arm]]}, default hand-off"
+    if arm == DEFAULT_ARM:
+        # Named as the other methods' arms are, so that a comparison's legend says which pre-training each line is.
+        return "SEMDICE, default hand-off"
     name = arm[len(WARM) + 1 :]
     element = WARM_ELEMENT_LABELS.get(name, name.replace("-", " "))
     return f"warm start without {element}" if arm.startswith(f"{WARM}-") else f"warm start with {element}"
