@@ -1,7 +1,7 @@
 """
-Reward-free pre-training on URLB: SEMDICE vs APT (SAC on a particle-based intrinsic reward) vs the
-uniform random policy, and on request CIC (``--methods ... cic``: a skill-conditioned SAC on APT's reward in a learned
-embedding), measured by the state entropy of the policy under the evaluation protocol.
+Reward-free pre-training on URLB: SEMDICE vs APT (SAC on a particle-based intrinsic reward) vs CIC (a
+skill-conditioned SAC on APT's reward in a learned embedding) vs the uniform random policy, measured by the state
+entropy of the policy under the evaluation protocol. ``--methods`` runs a subset.
 
 Every learning method gets the same network sizes, batch size, learning rate, warm-up, update
 frequency and env-step budget. The policy's state entropy (``sb3_semdice.evaluation.state_entropy``:

@@ -182,14 +182,15 @@ def test_benchmark_command_end_to_end(tmp_path, monkeypatch, capsys):
         "--steps", "300", "--eval-points", "1", "--seeds", "0", "--domains", "walker",
         "--n-states", "100", "--net-arch", "16", "16", "--batch-size", "16", "--learning-starts", "100",
         "--semdice-kwargs", json.dumps({"knn_k": 3, "batch_size": 16, "policy_kwargs": SMALL_SEMDICE}),
-        "--apt-knn-k", "3", "--output", str(output), "--plot", str(plot), "--cache", str(cache), "--no-progress",
+        "--apt-knn-k", "3", "--cic-knn-k", "3", "--output", str(output), "--plot", str(plot), "--cache", str(cache),
+        "--no-progress",
     ]  # fmt: skip
     main([*argv, "--save-models", str(tmp_path / "models")])
     saved = sorted(path.name for path in (tmp_path / "models").iterdir())
-    assert saved == ["walker_apt_seed0.zip", "walker_semdice_seed0.zip"]
+    assert saved == ["walker_apt_seed0.zip", "walker_cic_seed0.zip", "walker_semdice_seed0.zip"]
     result = json.loads(output.read_text())
     assert set(result) == {"config", "walker"}
-    assert set(result["walker"]) == {"semdice", "apt", "random"}
+    assert set(result["walker"]) == {"semdice", "apt", "cic", "random"}
     for data in result["walker"].values():
         assert data["steps"] == [0, 300]
         assert len(data["entropy"]) == 2 and all(len(per_seed) == 1 for per_seed in data["entropy"])
@@ -199,7 +200,7 @@ def test_benchmark_command_end_to_end(tmp_path, monkeypatch, capsys):
     assert plot.stat().st_size > 10_000
     assert "| walker |" in capsys.readouterr().out
     runs = json.loads(cache.read_text())
-    assert len(runs) == 3
+    assert len(runs) == 4
     semdice, apt = (
         next(run["config"] for key, run in runs.items() if f"/{method}/" in key) for method in ("semdice", "apt")
     )
@@ -239,7 +240,7 @@ def test_benchmark_command_end_to_end(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(pretraining, "run_one", real_run_one)
     main([*argv, "--save-models", str(tmp_path / "models")])
     out = capsys.readouterr().out
-    assert "3 runs, 2 cached" in out and f"walker/semdice/seed0 is cached, but {model} is missing" in out
+    assert "4 runs, 3 cached" in out and f"walker/semdice/seed0 is cached, but {model} is missing" in out
     assert model.exists() and cache.read_bytes() == cached_bytes
 
 
