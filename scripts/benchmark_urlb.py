@@ -62,7 +62,6 @@ from tqdm import tqdm
 from sb3_semdice.envs import DOMAINS
 from sb3_semdice.experiments.grid import check_backend, failure_message, relative_to, run_grid, save_json
 from sb3_semdice.experiments.pretraining import (
-    DEFAULT_METHODS,
     METHODS,
     PretrainingSettings,
     add_steps_to_reach_apt,
@@ -86,7 +85,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=DEFAULTS.steps, help="env-step budget of each run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--domains", nargs="+", choices=DOMAINS, default=list(DOMAINS))
-    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS))
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument(
         "--eval-points",
         type=int,

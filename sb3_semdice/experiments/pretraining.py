@@ -43,10 +43,9 @@ from sb3_semdice.experiments.grid import GridRun, PermanentRunError, load_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.semdice.policies import DEFAULT_NET_ARCH
 
+# The methods of the benchmark; the command runs all of them unless told a subset, so that its default remakes the
+# committed table and figure.
 METHODS = ("semdice", "apt", "cic", "random")
-# The methods of the main benchmark, whose runs the command makes unless told others: all of them, so that the
-# default command remakes the committed table and figure.
-DEFAULT_METHODS = METHODS
 ALGORITHMS: dict[str, type[SEMDICE] | type[APT] | type[CIC]] = {"semdice": SEMDICE, "apt": APT, "cic": CIC}
 # The entropy curves a run measures: every method's, and CIC's with its fine-tuning skill beside it.
 ENTROPY_FIGURES = ("entropy", "entropy_finetuning_skill")
