@@ -1,16 +1,17 @@
-"""Downstream study: SAC fine-tuned from a reward-free SEMDICE pre-training (warm start or not) versus SAC from scratch.
+"""Downstream study: SAC fine-tuned from a reward-free pre-training (its actor, its data or both) against scratch.
 
 For each domain and seed, SEMDICE is pre-trained on ``urlb/<domain>-pretrain-v0`` (rewards hidden) for
 ``--pretrain-steps``, or the model that ``scripts/benchmark_urlb.py --save-models`` saved is taken
 (``--pretrained-dir``). Then SAC is trained on each task for ``--finetune-steps`` in each arm (``scratch``, the
-``plain`` hand-off, the ``warm`` start and its ablations, the default hand-off from SEMDICE, APT or CIC), with the
-same networks, hyperparameters, seed and budget.
+``plain`` hand-off, the ``warm`` start and its ablations, the default hand-off from SEMDICE, APT or CIC, and the data
+hand-off's arms ``semdice+data``, ``cic+data``, ``apt+data``, ``data``, ``offline``, ...), with the same networks,
+hyperparameters, seed and budget.
 ``--arms`` run on ``--tasks`` x ``--seeds``; ``--ablation-arms`` run, beside ``warm`` as their reference, on
 ``--ablation-tasks`` (``domain/task`` ids) x ``--ablation-seeds``: one grid of runs, reported as two blocks, each per
 task (mean ± std over seeds) and per arm (the IQM over tasks x seeds with a stratified bootstrap 95 % interval). The
-warm start's goals are checked on the main block. The study lives in ``sb3_semdice.experiments``: its arms and
-configuration in ``finetuning``, its runs and their cache in ``finetuning_runs``, its summaries and goals in
-``finetuning_results``, its tables and figure in ``finetuning_report``.
+warm start's goals are checked on the main block. The study lives in ``sb3_semdice.experiments.finetuning``: its arms
+and configuration in ``config``, its runs and their cache in ``runs``, its summaries and goals in ``results``, its
+tables (``--rst`` writes them for the docs) and figure in ``report``.
 
 Finished runs are cached under ``--cache-dir`` (``benchmarks/finetune_cache``, whose ``runs.json`` files are
 committed): a re-run skips them, so an interrupted study resumes, in a fresh clone too. The runs go
@@ -31,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_semdice.envs import DOMAINS
-from sb3_semdice.experiments.finetuning import (
+from sb3_semdice.experiments.finetuning.config import (
     ARMS,
     WARM,
     FinetuneStudyConfig,
@@ -40,8 +41,8 @@ from sb3_semdice.experiments.finetuning import (
     parse_task_id,
     parse_warm_start,
 )
-from sb3_semdice.experiments.finetuning_report import report_study
-from sb3_semdice.experiments.finetuning_results import run_finetune_study
+from sb3_semdice.experiments.finetuning.report import report_study
+from sb3_semdice.experiments.finetuning.results import run_finetune_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,6 +82,7 @@ def parse_args(argv: list[str] | None) -> tuple[FinetuneStudyConfig, argparse.Na
     add_budget_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/finetune_study.json"))
     parser.add_argument("--figure", type=Path, default=Path("benchmarks/finetune_study.png"))
+    parser.add_argument("--rst", type=Path, help="also write the tables as reST there, for the docs to include")
     parser.add_argument(
         "--cache-dir", type=Path, default=ROOT / "benchmarks" / "finetune_cache",
         help="models and finished runs (the runs are committed, the models are not: a fresh clone resumes)",
@@ -122,7 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """
     config, args = parse_args(argv)
     results = run_finetune_study(config, ROOT)
-    report_study(results, args.out, args.figure)
+    report_study(results, args.out, args.figure, args.rst)
     return results
 
 

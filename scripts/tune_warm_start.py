@@ -1,7 +1,7 @@
 """
 Choose the warm start's anchor and critic warm-up on a tuning seed, apart from the seeds ``finetune_study.py`` reports.
 
-The protocol is :mod:`sb3_semdice.experiments.finetuning_tuning`'s (docs/benchmarks/finetune.rst, "How the warm
+The protocol is :mod:`sb3_semdice.experiments.finetuning.tuning`'s (docs/benchmarks/finetune.rst, "How the warm
 start's defaults were chosen"): the fine-tuning study's ``warm`` arm on walker stand, walk and flip, at the study's
 budget, once per variant of ``VARIANTS``, each scored by the area under its return curve divided by the step-0
 return; the highest score is chosen. The tuning seeds (``--seeds``, 100) are never the study's reported seeds 0-2.
@@ -21,8 +21,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from sb3_semdice.experiments.finetuning import FinetuneStudyConfig, add_budget_arguments, budget_from_flags
-from sb3_semdice.experiments.finetuning_tuning import VARIANTS, check_tuning_seeds, tune_warm_start, variant_config
+from sb3_semdice.experiments.finetuning.config import FinetuneStudyConfig, add_budget_arguments, budget_from_flags
+from sb3_semdice.experiments.finetuning.tuning import VARIANTS, check_tuning_seeds, tune_warm_start, variant_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

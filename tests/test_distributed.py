@@ -23,7 +23,9 @@ import optuna
 import pytest
 from tqdm import tqdm
 
-from sb3_semdice.experiments import finetuning, finetuning_runs, grid, pretraining
+from sb3_semdice.experiments import grid, pretraining
+from sb3_semdice.experiments.finetuning import config as finetuning
+from sb3_semdice.experiments.finetuning import runs as finetuning_runs
 from sb3_semdice.experiments.grid import GridRun, load_json, merge_json, relative_to, run_grid
 from sb3_semdice.experiments.pretraining import PretrainingSettings
 

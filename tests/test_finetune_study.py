@@ -20,19 +20,19 @@ from rliable import metrics
 from sb3_semdice import SEMDICE
 from sb3_semdice.baselines import APT, CIC
 from sb3_semdice.envs import TASKS
-from sb3_semdice.experiments import finetuning as study
-from sb3_semdice.experiments import finetuning_results
-from sb3_semdice.experiments import finetuning_runs as runs
 from sb3_semdice.experiments.expert_scores import EXPERT_RETURNS, expert_normalized, expert_return
-from sb3_semdice.experiments.finetuning import FinetuneStudyConfig
-from sb3_semdice.experiments.finetuning_report import (
+from sb3_semdice.experiments.finetuning import config as study
+from sb3_semdice.experiments.finetuning import results as finetuning_results
+from sb3_semdice.experiments.finetuning import runs
+from sb3_semdice.experiments.finetuning.config import FinetuneStudyConfig
+from sb3_semdice.experiments.finetuning.report import (
     arm_colours,
     describe_checks,
     plot_profiles,
     profile_path,
     report_study,
 )
-from sb3_semdice.experiments.finetuning_results import (
+from sb3_semdice.experiments.finetuning.results import (
     Bootstrap,
     arm_aggregate,
     check_goals,

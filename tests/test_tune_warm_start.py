@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from sb3_semdice import SEMDICE
-from sb3_semdice.experiments import finetuning_tuning as tune
-from sb3_semdice.experiments.finetuning import add_budget_arguments, budget_from_flags
+from sb3_semdice.experiments.finetuning import tuning as tune
+from sb3_semdice.experiments.finetuning.config import add_budget_arguments, budget_from_flags
 
 ROOT = Path(__file__).resolve().parents[1]
 

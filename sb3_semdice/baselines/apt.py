@@ -17,10 +17,11 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_semdice.common.buffers import PhysicsStateStore
 from sb3_semdice.common.density import RunningRMS, RunningStd, knn_distances
 
 
-class APTReplayBuffer(ReplayBuffer):
+class APTReplayBuffer(PhysicsStateStore, ReplayBuffer):
     """
     A replay buffer whose sampled batches carry APT's particle-based intrinsic reward instead of the
     stored environment reward, so an unmodified SB3 ``SAC`` maximises the entropy of the buffer's states.
@@ -56,6 +57,8 @@ class APTReplayBuffer(ReplayBuffer):
     :param reward_offset: The c in log(c + distance) (URLB's APT: 1).
     :param knn_standardize: Divide each observation dimension by its running standard deviation
         before the k-NN search (as SEMDICE's ``knn_standardize``); URLB's APT does not.
+    :param store_physics_states: Keep each transition's physics state for relabelling
+        (:class:`~sb3_semdice.common.buffers.PhysicsStateStore`).
     """
 
     def __init__(
@@ -72,6 +75,7 @@ class APTReplayBuffer(ReplayBuffer):
         knn_rms: bool = True,
         reward_offset: float = 1.0,
         knn_standardize: bool = False,
+        store_physics_states: bool = False,
     ):
         if not isinstance(observation_space, spaces.Box):
             raise ValueError(
@@ -90,6 +94,7 @@ class APTReplayBuffer(ReplayBuffer):
             n_envs=n_envs,
             optimize_memory_usage=optimize_memory_usage,
             handle_timeout_termination=handle_timeout_termination,
+            store_physics_states=store_physics_states,
         )
         self.knn_k = knn_k
         self.knn_avg = knn_avg

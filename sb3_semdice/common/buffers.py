@@ -9,6 +9,11 @@ quadruped), and even a 32-bit index per transition would add 1.8 %. So the buffe
 small table of the episodes they hold: the step at which each began and its first observation. A
 transition finds its episode by binary search on its step, and the table costs one observation and
 8 bytes per episode held, not per transition.
+
+Opt-in (``store_physics_states=True``), every buffer here, APT's and CIC's included, also keeps each transition's
+physics state after its step, from ``info["physics_state"]`` (which the URLB environments report): the reward of
+any URLB task is a function of it, so :func:`~sb3_semdice.common.relabel.relabel` can relabel the transitions
+exactly for a downstream task.
 """
 
 from __future__ import annotations
@@ -120,6 +125,55 @@ class _EpisodeTable:
         return _map_observations(lambda table: table[rows], self.first_observations)
 
 
+class PhysicsStateStore:
+    """
+    Keep, beside each transition, the physics state its step left (``info["physics_state"]``), as float64.
+
+    A mixin before an SB3 ``ReplayBuffer`` (class): ``store_physics_states=False`` (the default) stores nothing and
+    leaves the buffer as it was. The states pickle with the buffer (``save_replay_buffer``/``load_replay_buffer``).
+
+    :param store_physics_states: keep the states; each ``add`` then needs ``info["physics_state"]`` from every env
+    """
+
+    n_envs: int
+    pos: int
+    buffer_size: int
+    # Class-level defaults, so that buffers pickled before this mixin existed load as not storing states.
+    store_physics_states: bool = False
+    next_physics_states: np.ndarray | None = None
+
+    def __init__(self, *args: Any, store_physics_states: bool = False, **kwargs: Any) -> None:
+        if not isinstance(store_physics_states, bool):
+            raise TypeError(f"store_physics_states must be a bool, got {store_physics_states!r}.")
+        super().__init__(*args, **kwargs)
+        self.store_physics_states = store_physics_states
+        # [buffer_size, n_envs, state_size], allocated at the first add, when the state's size is known.
+        self.next_physics_states = None
+
+    def add(
+        self, obs: Any, next_obs: Any, action: np.ndarray, reward: np.ndarray, done: np.ndarray, infos: Any
+    ) -> None:
+        if self.store_physics_states:
+            self._record_physics_states(infos)
+        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
+
+    def _record_physics_states(self, infos: list[dict[str, Any]]) -> None:
+        # Imported here: importing the environments package registers gymnasium ids, which buffers need not do.
+        from sb3_semdice.envs.wrappers import PHYSICS_STATE_KEY
+
+        missing = [env for env, info in enumerate(infos) if PHYSICS_STATE_KEY not in info]
+        if missing:
+            raise ValueError(
+                f"store_physics_states=True needs info[{PHYSICS_STATE_KEY!r}] from every env's step; env "
+                f"{missing[0]}'s info has none. The urlb/... environments report it; for another environment, "
+                "relabel from observations with relabel(..., reward_fn=...) and drop store_physics_states."
+            )
+        states = np.stack([np.asarray(info[PHYSICS_STATE_KEY], dtype=np.float64) for info in infos])
+        if self.next_physics_states is None:
+            self.next_physics_states = np.zeros((self.buffer_size, self.n_envs, states.shape[1]), dtype=np.float64)
+        self.next_physics_states[self.pos] = states
+
+
 class _EpisodeStartTracker:
     """
     Bookkeeping shared by both buffers: which env starts a new episode at the next ``add``,
@@ -226,7 +280,7 @@ def held_nbytes(buffer: Any) -> int:
     return 0
 
 
-class DICEReplayBuffer(_EpisodeStartTracker, ReplayBuffer):
+class DICEReplayBuffer(_EpisodeStartTracker, PhysicsStateStore, ReplayBuffer):
     """
     SB3's ``ReplayBuffer`` that also stores the first observation of each transition's episode.
 
@@ -234,7 +288,7 @@ class DICEReplayBuffer(_EpisodeStartTracker, ReplayBuffer):
     ``optimize_memory_usage`` and time-limit truncations; it pickles with
     ``save_replay_buffer``/``load_replay_buffer``. The arguments are those of
     :class:`stable_baselines3.common.buffers.ReplayBuffer`, plus ``store_initial_observations``
-    (see :class:`_EpisodeStartTracker`).
+    (see :class:`_EpisodeStartTracker`) and ``store_physics_states`` (see :class:`PhysicsStateStore`).
     """
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DICEReplayBufferSamples:  # type: ignore[override]
@@ -263,12 +317,13 @@ class DICEReplayBuffer(_EpisodeStartTracker, ReplayBuffer):
         return self.to_torch(self._normalize_obs(observations, env))  # type: ignore[arg-type]
 
 
-class DictDICEReplayBuffer(_EpisodeStartTracker, DictReplayBuffer):
+class DictDICEReplayBuffer(_EpisodeStartTracker, PhysicsStateStore, DictReplayBuffer):
     """
     SB3's ``DictReplayBuffer`` that also stores the first observation of each transition's episode.
 
     The arguments are those of :class:`stable_baselines3.common.buffers.DictReplayBuffer`,
-    plus ``store_initial_observations`` (see :class:`_EpisodeStartTracker`).
+    plus ``store_initial_observations`` (see :class:`_EpisodeStartTracker`) and ``store_physics_states``
+    (see :class:`PhysicsStateStore`).
     """
 
     def _get_samples(  # type: ignore[override]

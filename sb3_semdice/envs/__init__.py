@@ -16,13 +16,14 @@ from sb3_semdice.envs.registration import (
     register_urlb_envs,
     urlb_env_id,
 )
-from sb3_semdice.envs.wrappers import RewardFreeWrapper, URLBWrapper
+from sb3_semdice.envs.wrappers import PHYSICS_STATE_KEY, RewardFreeWrapper, URLBWrapper
 
 register_urlb_envs()
 
 __all__ = [
     "DOMAINS",
     "EPISODE_STEPS",
+    "PHYSICS_STATE_KEY",
     "PRETRAIN_TASKS",
     "TASKS",
     "RewardFreeWrapper",

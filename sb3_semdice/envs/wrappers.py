@@ -8,6 +8,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+#: The ``info`` key under which the URLB environments report the physics state (qpos, qvel, act) after each step
+#: and reset: what the reward of that step is a function of, so that stored transitions can be relabelled exactly.
+PHYSICS_STATE_KEY = "physics_state"
+
 
 class URLBWrapper(gym.Wrapper):
     """
@@ -15,7 +19,8 @@ class URLBWrapper(gym.Wrapper):
     in [-1, 1], rescaled affinely to the native action bounds (quadruped's and jaco's are not all +/-1).
 
     Works on any Shimmy ``DmControlCompatibilityV0`` environment, so it can serve as rl_zoo3's
-    ``env_wrapper`` for Shimmy's own ``dm_control/...`` ids.
+    ``env_wrapper`` for Shimmy's own ``dm_control/...`` ids. Every ``reset`` and ``step`` reports the physics
+    state it leaves (``physics.get_state()``) as ``info["physics_state"]`` (``PHYSICS_STATE_KEY``).
 
     :param env: environment with a Dict of Box observations and a bounded Box action space
     :param flatten: concatenate the observation entries, in the Dict space's key order, into one float32
@@ -65,12 +70,16 @@ class URLBWrapper(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         observation, info = self.env.reset(seed=seed, options=options)
-        return self.observation(observation), info
+        return self.observation(observation), self._with_physics_state(info)
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         observation, reward, terminated, truncated, info = self.env.step(self.action(action))
         # Shimmy returns the int 0 for a zero reward; keep the reward type stable.
-        return self.observation(observation), float(reward), terminated, truncated, info
+        return self.observation(observation), float(reward), terminated, truncated, self._with_physics_state(info)
+
+    def _with_physics_state(self, info: dict[str, Any]) -> dict[str, Any]:
+        info[PHYSICS_STATE_KEY] = self.unwrapped.physics.get_state()  # type: ignore[attr-defined]
+        return info
 
     def close(self) -> None:
         # Gymnasium allows repeated close calls, but Shimmy frees the physics on the first one and a

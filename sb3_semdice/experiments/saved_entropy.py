@@ -23,7 +23,7 @@ from sb3_semdice.baselines import APT, CIC
 from sb3_semdice.envs import DOMAINS, urlb_env_id
 from sb3_semdice.evaluation import DEFAULT_K, DEFAULT_N_STATES
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET
-from sb3_semdice.experiments.finetuning import SEMDICE_METHOD, model_name
+from sb3_semdice.experiments.finetuning.config import SEMDICE_METHOD, model_name
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 from sb3_semdice.experiments.pretraining import measure_entropy
 from sb3_semdice.semdice import SEMDICE

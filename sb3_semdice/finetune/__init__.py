@@ -1,7 +1,8 @@
 """
 Fine-tuning from SEMDICE: hand a pre-trained SEMDICE actor to an ordinary SB3 ``SAC``, ``TD3`` or ``DDPG``
 for a downstream task (:mod:`~sb3_semdice.finetune.handoff`), warm-start it
-(:mod:`~sb3_semdice.finetune.warm_start`), with the settings of sb3-semdice's hyperparameter files
+(:mod:`~sb3_semdice.finetune.warm_start`), hand it the pre-training's data relabelled for the task
+(:mod:`~sb3_semdice.finetune.prior_data`), with the settings of sb3-semdice's hyperparameter files
 (:mod:`~sb3_semdice.finetune.hyperparams`), or let the critic choose between the pre-trained actor and a learner
 (:mod:`~sb3_semdice.finetune.expansion`), from Python or the command line (:mod:`~sb3_semdice.finetune.cli`)::
 
@@ -20,10 +21,10 @@ from sb3_semdice.finetune.pretrained import (
     load_semdice,
     resolve_algo,
 )
+from sb3_semdice.finetune.prior_data import PriorDataMixin, load_prior_buffer, prior_replay_buffer
+from sb3_semdice.finetune.settings import ANCHORS, PriorData, WarmStart
 from sb3_semdice.finetune.warm_start import (
-    ANCHORS,
     WARM_START_CLASSES,
-    WarmStart,
     WarmStartDDPG,
     WarmStartSAC,
     WarmStartTD3,
@@ -36,6 +37,8 @@ __all__ = [
     "WARM_START_CLASSES",
     "ExpansionSAC",
     "PretrainedActor",
+    "PriorData",
+    "PriorDataMixin",
     "WarmStart",
     "WarmStartDDPG",
     "WarmStartSAC",
@@ -47,10 +50,12 @@ __all__ = [
     "hyperparams_folder",
     "init_from_semdice",
     "load_pretrained",
+    "load_prior_buffer",
     "load_semdice",
     "main",
     "make_finetune_model",
     "parse_args",
+    "prior_replay_buffer",
     "read_hyperparams",
     "resolve_algo",
     "warm_start_class",

@@ -21,7 +21,9 @@ import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids)
 from sb3_semdice.finetune.cli import (
     HYPERPARAMS_FLAG,
     SettingsAction,
+    add_prior_data_arguments,
     add_warm_start_arguments,
+    prior_data_from_args,
     warm_start_flags,
     warm_start_from_args,
 )
@@ -226,8 +228,12 @@ def train(argv: Sequence[str]) -> None:
     parser.add_argument("--pretrained", default=None)
     parser.add_argument("--copy-critic", action="store_true")
     add_warm_start_arguments(parser)
+    add_prior_data_arguments(parser)
     ours, rest = parser.parse_known_args(argv)
+    prior_buffer, prior_data, copy_actor = prior_data_from_args(ours)
     if ours.pretrained is None:
+        if prior_buffer is not None:
+            raise ValueError("--prior-buffer hands on a pre-training's data: add the model with --pretrained PATH.")
         if ours.copy_critic:
             raise ValueError("--copy-critic needs --pretrained PATH.")
         if ours.expansion:
@@ -244,7 +250,7 @@ def train(argv: Sequence[str]) -> None:
     os.environ.setdefault("MUJOCO_GL", "disable")
     manager = functools.partial(
         SEMDICEExperimentManager, pretrained=ours.pretrained, copy_critic=ours.copy_critic, warm_start=warm_start,
-        expansion=ours.expansion,
+        expansion=ours.expansion, prior_buffer=prior_buffer, prior_data=prior_data, copy_actor=copy_actor,
     )  # fmt: skip
     with _patched(rl_zoo3.train, "ExperimentManager", manager), _script_argv("train", rest):
         rl_zoo3.train.train()

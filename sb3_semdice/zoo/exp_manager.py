@@ -20,7 +20,9 @@ from sb3_semdice.finetune.cli import EXPANSION_HAND_OFF, expansion_problems
 from sb3_semdice.finetune.handoff import init_from_semdice, make_finetune_model
 from sb3_semdice.finetune.pretrained import ALGOS as FINETUNE_ALGOS
 from sb3_semdice.finetune.pretrained import check_pretrained
-from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
+from sb3_semdice.finetune.prior_data import prior_replay_buffer
+from sb3_semdice.finetune.settings import PriorData, WarmStart
+from sb3_semdice.finetune.warm_start import warm_start_class
 from sb3_semdice.semdice import SEMDICE
 from sb3_semdice.zoo.callbacks import EntropyTrialEvalCallback, entropy_scale, single_env, states_per_evaluation
 from sb3_semdice.zoo.hyperparams_opt import MAX_BATCH_SIZE
@@ -84,6 +86,11 @@ class SEMDICEExperimentManager(ExperimentManager):
     :param warm_start: with ``pretrained``: ``True`` for :class:`~sb3_semdice.finetune.WarmStart`'s defaults
         (none with ``expansion``), a ``WarmStart``, or ``False`` / ``None`` for the plain hand-off
     :param expansion: with ``pretrained`` and SAC: policy expansion, with its defaults, instead of the warm start
+    :param prior_buffer: with ``pretrained``: the pre-training's replay buffer file, relabelled for the env's task and
+        mixed into every batch (:func:`~sb3_semdice.finetune.make_finetune_model`'s data hand-off)
+    :param prior_data: how the prior data is used (:class:`~sb3_semdice.finetune.PriorData`; ``None``: its defaults)
+    :param copy_actor: with ``pretrained``: start from the pre-trained actor (``False``: the model's fresh one, with
+        the data hand-off and ``warm_start=False``)
     :param kwargs: rl_zoo3's keyword arguments
     """
 
@@ -94,9 +101,17 @@ class SEMDICEExperimentManager(ExperimentManager):
         copy_critic: bool = False,
         warm_start: WarmStart | bool | None = True,
         expansion: bool = False,
+        prior_buffer: str | None = None,
+        prior_data: PriorData | None = None,
+        copy_actor: bool = True,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        if prior_buffer is not None and pretrained is None:
+            raise ValueError("The data hand-off comes with the pre-trained model: pass pretrained=<zip> too.")
+        self.prior_buffer = prior_buffer
+        self.prior_data = prior_data
+        self.copy_actor = copy_actor
         if expansion and pretrained is None:
             raise ValueError("Policy expansion needs the pre-trained model: pass pretrained=<SEMDICE zip>.")
         self.pretrained = pretrained
@@ -115,6 +130,9 @@ class SEMDICEExperimentManager(ExperimentManager):
         self.args.copy_critic = copy_critic
         self.args.warm_start = None if self.warm_start is None else asdict(self.warm_start)
         self.args.expansion = expansion
+        self.args.prior_buffer = prior_buffer
+        self.args.prior_data = None if prior_data is None else asdict(prior_data)
+        self.args.copy_actor = copy_actor
 
     def _check_pretrained(self, pretrained: str) -> None:
         problems = []
@@ -136,6 +154,10 @@ class SEMDICEExperimentManager(ExperimentManager):
             problems += expansion_problems(self.algo, self.copy_critic)
             if self.warm_start is not None:
                 problems.append("Policy expansion replaces the warm start: pass warm_start=True or False with it.")
+            if self.prior_buffer is not None:
+                problems.append("Policy expansion does not take prior data yet: drop --prior-buffer or --expansion.")
+        if not self.copy_actor and self.warm_start is not None:
+            problems.append("A fresh actor leaves the warm start nothing to keep: add --no-warm-start.")
         if problems:
             raise ValueError("\n".join(problems))
 
@@ -159,10 +181,15 @@ class SEMDICEExperimentManager(ExperimentManager):
                 make_finetune_model, self.algo, pretrained=pretrained, warm_start=None, expansion=True
             )
         else:
+            data: dict[str, Any] = {}
+            if self.prior_buffer is not None:
+                relabelled = prior_replay_buffer(self.prior_buffer, self.env_name.gym_id, progress_bar=True)
+                data = {"prior_buffer": relabelled, "prior_data": self.prior_data}
             build = functools.partial(
                 warm_start_class(original),  # type: ignore[arg-type]
                 pretrained=pretrained,
                 warm_start=self.warm_start,
+                **data,
             )
         algos[self.algo] = build  # type: ignore[assignment]
         try:
@@ -171,7 +198,7 @@ class SEMDICEExperimentManager(ExperimentManager):
             algos[self.algo] = original
 
     def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
-        if self.pretrained is None or (self.warm_start is None and not self.expansion):
+        if self.pretrained is None or (self.warm_start is None and not self.expansion and self.prior_buffer is None):
             results = super().setup_experiment()
         else:
             with self._finetune_algorithm(self.pretrained):
@@ -183,7 +210,7 @@ class SEMDICEExperimentManager(ExperimentManager):
             if self.expansion:
                 # make_finetune_model made the pre-trained actor the model's prior.
                 print(f"Hand-off from {self.pretrained}: {EXPANSION_HAND_OFF}")
-            else:
+            elif self.copy_actor:
                 init_from_semdice(model, self.pretrained, copy_critic=self.copy_critic)  # type: ignore[arg-type]
                 print(f"Initialised the {self.algo.upper()} actor from {self.pretrained}")
                 print(f"Warm start: {self.warm_start if self.warm_start is not None else 'off (plain hand-off)'}")

@@ -45,6 +45,8 @@ class CICReplayBuffer(APTReplayBuffer):
         use the distance to the ``knn_k``-th only.
     :param knn_rms: Divide the distances by their running RMS.
     :param reward_offset: The c in log(c + distance) (the authors': 1).
+    :param store_physics_states: Keep each transition's physics state for relabelling
+        (:class:`~sb3_semdice.common.buffers.PhysicsStateStore`).
     """
 
     def __init__(
@@ -61,6 +63,7 @@ class CICReplayBuffer(APTReplayBuffer):
         knn_avg: bool = True,
         knn_rms: bool = True,
         reward_offset: float = 1.0,
+        store_physics_states: bool = False,
     ):
         if optimize_memory_usage:
             raise ValueError(
@@ -78,6 +81,7 @@ class CICReplayBuffer(APTReplayBuffer):
             knn_avg=knn_avg,
             knn_rms=knn_rms,
             reward_offset=reward_offset,
+            store_physics_states=store_physics_states,
         )
         self.skill_dim = skill_dim
         self.skills = np.zeros((self.buffer_size, self.n_envs, skill_dim), dtype=np.float32)

@@ -8,19 +8,23 @@ from typing import Any
 
 import numpy as np
 
-from sb3_semdice.experiments.finetuning import ARMS, METHOD_NAMES, SCRATCH, WARM, arm_label, arm_method, run_key
-from sb3_semdice.experiments.finetuning_results import WORTH_IT_FACTOR
+from sb3_semdice.experiments.finetuning.config import ARMS, METHOD_NAMES, SCRATCH, WARM, arm_label, arm_method, run_key
+from sb3_semdice.experiments.finetuning.results import WORTH_IT_FACTOR
 from sb3_semdice.experiments.grid import save_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 
 
-def report_study(results: dict[str, Any], out: Path, figure: Path) -> None:
+def report_study(results: dict[str, Any], out: Path, figure: Path, rst: Path | None = None) -> None:
     """
-    Write the results (:func:`~sb3_semdice.experiments.finetuning_results.run_finetune_study`) to ``out``, their
+    Write the results (:func:`~sb3_semdice.experiments.finetuning.results.run_finetune_study`) to ``out``, their
     figure to ``figure`` and the performance profiles beside it (:func:`profile_path`), and print each block's table,
     the goal checks and the timing.
+
+    :param rst: also write the blocks' tables there, as reST for the docs (:func:`write_rst`)
     """
     save_json(out, results)
+    if rst is not None:
+        write_rst(results, rst)
     plot_study(results, figure)
     profiles = profile_path(figure)
     plot_profiles(results, profiles)
@@ -30,7 +34,7 @@ def report_study(results: dict[str, Any], out: Path, figure: Path) -> None:
     print(f"\n{describe_checks(results['checks'])}")
     for improvement in results["blocks"]["main"]["improvement"]:
         print(describe_improvement(improvement))
-    print(f"\nWrote {out}, {figure} and {profiles}")
+    print(f"\nWrote {out}, {figure} and {profiles}" + ("" if rst is None else f", and {rst}"))
     timing = results["seconds_per_1k_steps"]
     print("Wall-clock seconds per 1000 steps: " + ", ".join(f"{name} {value:.1f}" for name, value in timing.items()))
 
@@ -124,35 +128,59 @@ def describe_estimate(value: dict[str, Any], digits: int = 1) -> str:
     return f"{value['value']:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
-def markdown_table(summary: dict[str, Any]) -> str:
+def table_rows(summary: dict[str, Any]) -> list[list[str]]:
     """
-    :return: a block's final returns (mean ± std over seeds, and the mean expert-normalised score) and step-0 means per
-        task, and its aggregates (the IQMs, the optimality gap and the area under the curve over step 0), in markdown
+    :return: a block's table, its header first: the final returns (mean ± std over seeds, and the mean
+        expert-normalised score) and step-0 means per task, and its aggregates (the IQMs, the optimality gap and the
+        area under the curve over step 0)
     """
     arms = summary["arms"]
-    lines = [
-        f"| domain | task | {' | '.join(arm_label(arm) for arm in arms)} | step 0: {' / '.join(arms)} |",
-        f"|---|---|{'---|' * (len(arms) + 1)}",
-    ]
+    rows = [["domain", "task", *(arm_label(arm) for arm in arms), f"step 0: {' / '.join(arms)}"]]
     for row in summary["per_task"]:
         cells = [
             f"{row[arm]['mean']:.1f} ± {row[arm]['std']:.1f} ({row[arm]['expert_normalized']['mean']:.3f})"
             for arm in arms
         ]
         initial = " / ".join(f"{row[arm]['initial']['mean']:.1f}" for arm in arms)
-        lines.append(f"| {row['domain']} | {row['task']} | {' | '.join(cells)} | {initial} |")
+        rows.append([row["domain"], row["task"], *cells, initial])
     aggregates = [summary["aggregate"][arm] for arm in arms]
     grid = f"{len(summary['tasks'])} tasks x {len(summary['seeds'])} seeds"
-    iqms = [describe_estimate(value["final"]["iqm"]) for value in aggregates]
-    lines.append(f"| IQM [95 % CI] | {grid} | {' | '.join(iqms)} | |")
+    rows.append(["IQM [95 % CI]", grid, *(describe_estimate(value["final"]["iqm"]) for value in aggregates), ""])
     scores = [value["expert_normalized"] for value in aggregates]
-    score_iqms = [describe_estimate(value["iqm"], 3) for value in scores]
-    lines.append(f"| IQM [95 % CI] | expert-normalised | {' | '.join(score_iqms)} | |")
+    rows.append(["IQM [95 % CI]", "expert-normalised", *(describe_estimate(v["iqm"], 3) for v in scores), ""])
     gaps = [describe_estimate(value["optimality_gap"], 3) for value in scores]
-    lines.append(f"| optimality gap [95 % CI] | expert-normalised | {' | '.join(gaps)} | |")
+    rows.append(["optimality gap [95 % CI]", "expert-normalised", *gaps, ""])
     areas = ["n/a" if value["normalised_area"] is None else f"{value['normalised_area']:.3f}" for value in aggregates]
-    lines.append(f"| return / step 0, mean after step 0 | | {' | '.join(areas)} | |")
-    return "\n".join(lines)
+    rows.append(["return / step 0, mean after step 0", "", *areas, ""])
+    return rows
+
+
+def markdown_table(summary: dict[str, Any]) -> str:
+    """:return: the block's table (:func:`table_rows`) in markdown"""
+    header, *rows = table_rows(summary)
+    lines = [f"| {' | '.join(header)} |", f"|{'---|' * len(header)}"]
+    return "\n".join(lines + [f"| {' | '.join(row)} |" for row in rows])
+
+
+def rst_table(summary: dict[str, Any]) -> str:
+    """:return: the block's table (:func:`table_rows`) as a reST list-table, for the docs to include"""
+    lines = [".. list-table::", "   :header-rows: 1", ""]
+    for row in table_rows(summary):
+        lines += [f"   * - {row[0]}", *(f"     - {cell}" for cell in row[1:])]
+    return "\n".join(lines) + "\n"
+
+
+def write_rst(results: dict[str, Any], path: Path) -> None:
+    """Write every block's table (:func:`rst_table`) to ``path``, each under its name, for the docs to include."""
+    parts = []
+    for name, summary in results["blocks"].items():
+        title = f"{name.capitalize()} block: final return, mean ± std over seeds (expert-normalised mean)"
+        seeds = ", ".join(str(seed) for seed in summary["seeds"])
+        parts.append(f"**{title}**, seeds {seeds}:\n\n{rst_table(summary)}")
+    improvements = [describe_improvement(improvement) for improvement in results["blocks"]["main"]["improvement"]]
+    if improvements:
+        parts.append("\n".join(f"* {line}" for line in improvements) + "\n")
+    path.write_text("\n".join(parts))
 
 
 def profile_path(figure: Path) -> Path:

@@ -27,7 +27,7 @@ the first step and every ``eval_every`` steps, over ``eval_episodes`` episodes (
 evaluation of a task and seed from the same start states, so that every arm and every point of a curve is measured on
 the same ones.
 
-The runs themselves and their cache are in :mod:`sb3_semdice.experiments.finetuning_runs`.
+The runs themselves and their cache are in :mod:`sb3_semdice.experiments.finetuning.runs`.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from typing import Any
 
 from sb3_semdice.envs import DOMAINS, TASKS
 from sb3_semdice.experiments.grid import check_backend
-from sb3_semdice.finetune import WarmStart
+from sb3_semdice.finetune import PriorData, WarmStart
 
 SCRATCH = "scratch"
 # The arms fine-tuned from SEMDICE: the WarmStart fields that differ from its defaults, or None for the plain hand-off.
@@ -68,7 +68,41 @@ SEMDICE_METHOD = "semdice"
 # from SEMDICE's: the method whose model each pre-trains (or takes from pretrained_dir).
 METHOD_ARMS: dict[str, str] = {"apt": "apt", "cic": "cic"}
 METHOD_NAMES = {"apt": "APT", "cic": "CIC"}
-ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS, *METHOD_ARMS)
+
+
+@dataclass(frozen=True)
+class DataArm:
+    """
+    An arm of the data hand-off: SAC starts with a pre-training's replay data, relabelled for the task.
+
+    :param method: the pre-training whose data (and, with ``copy_actor``, actor) the arm takes
+    :param copy_actor: start from the pre-trained actor, warm-started as the default hand-off does; else SAC's own
+        fresh actor, with SB3's uniform warm-up
+    :param offline_only: no env step at all: the updates of an online arm, on the prior data alone, evaluated at the
+        same points (ExORL's measure of the data itself)
+    :param prior_data: ``PriorData`` fields that replace the study's (``DATA_HANDOFF``)
+    """
+
+    method: str
+    copy_actor: bool = True
+    offline_only: bool = False
+    prior_data: dict[str, Any] = field(default_factory=dict)
+
+
+# How the data arms use the prior data: RLPD's symmetric batches, and an offline warm-up before the first env step.
+DATA_HANDOFF = PriorData(prior_fraction=0.5, offline_updates=2000)
+DATA_ARMS: dict[str, DataArm] = {
+    "semdice+data": DataArm(SEMDICE_METHOD),
+    "cic+data": DataArm("cic"),
+    "apt+data": DataArm("apt"),
+    # SEMDICE's data with SAC's own fresh actor, and the data alone with no env step.
+    "data": DataArm(SEMDICE_METHOD, copy_actor=False),
+    "offline": DataArm(SEMDICE_METHOD, copy_actor=False, offline_only=True),
+    # The data hand-off without its offline warm-up, and with batches drawn from one pool.
+    "semdice+data-warmup": DataArm(SEMDICE_METHOD, prior_data={"offline_updates": 0}),
+    "semdice+data-one-pool": DataArm(SEMDICE_METHOD, prior_data={"prior_fraction": None}),
+}
+ARMS = (SCRATCH, *HANDOFF_ARMS, *EXPANSION_ARMS, *METHOD_ARMS, *DATA_ARMS)
 WARM = "warm"
 # How labels name the warm start's elements whose arm names do not read as words.
 WARM_ELEMENT_LABELS = {
@@ -219,6 +253,8 @@ def arm_label(arm: str) -> str:
         return "policy expansion" + (" (the learner starts as the prior)" if EXPANSION_ARMS[arm] else "")
     if arm in METHOD_ARMS:
         return f"{METHOD_NAMES[METHOD_ARMS[arm]]}, default hand-off"
+    if arm in DATA_ARMS:
+        return data_arm_label(arm)
     if arm == DEFAULT_ARM:
         # Named as the other methods' arms are, so that a comparison's legend says which pre-training each line is.
         return "SEMDICE, default hand-off"
@@ -227,11 +263,33 @@ def arm_label(arm: str) -> str:
     return f"warm start without {element}" if arm.startswith(f"{WARM}-") else f"warm start with {element}"
 
 
+def data_arm_label(arm: str) -> str:
+    """:return: what the table, the figure and the progress bar call a data arm"""
+    data = DATA_ARMS[arm]
+    source = METHOD_NAMES.get(data.method, "SEMDICE")
+    if data.offline_only:
+        return f"{source} data alone, offline"
+    if not data.copy_actor:
+        return f"{source} data, fresh actor"
+    changed = {"offline_updates": "without offline warm-up", "prior_fraction": "in one pool"}
+    return " ".join([f"{source} actor + data", *(changed[name] for name in data.prior_data)])
+
+
+def arm_prior_data(arm: str) -> PriorData | None:
+    """:return: how the arm uses the pre-training's data (``None``: it uses none)"""
+    if arm not in DATA_ARMS:
+        return None
+    return PriorData(**{**asdict(DATA_HANDOFF), **DATA_ARMS[arm].prior_data})
+
+
 def arm_warm_start(arm: str, base: dict[str, Any] | None = None) -> WarmStart | None:
     """
     :param base: ``WarmStart`` fields that replace its defaults in every warm arm (``--warm-start``)
-    :return: the arm's warm start; ``None`` for SAC from scratch and the plain hand-off
+    :return: the arm's warm start; ``None`` for SAC from scratch, the plain hand-off and the data arms with a fresh
+        actor
     """
+    if arm in DATA_ARMS:
+        return arm_warm_start(DEFAULT_ARM, base) if DATA_ARMS[arm].copy_actor else None
     if arm in METHOD_ARMS:
         return arm_warm_start(DEFAULT_ARM, base)
     overrides = HANDOFF_ARMS.get(arm)
@@ -247,6 +305,12 @@ def recorded_warm_start(arm: str, base: dict[str, Any] | None = None) -> dict[st
     """:return: the arm's warm start as its runs record it (``None``: none), which tells stale cached runs apart"""
     warm_start = arm_warm_start(arm, base)
     return None if warm_start is None else asdict(warm_start)
+
+
+def recorded_prior_data(arm: str) -> dict[str, Any] | None:
+    """:return: how the arm uses the pre-training's data as its runs record it (``None``: none)"""
+    prior_data = arm_prior_data(arm)
+    return None if prior_data is None else asdict(prior_data)
 
 
 def parse_warm_start(text: str) -> dict[str, Any]:
@@ -317,6 +381,8 @@ def arm_method(arm: str) -> str | None:
     """:return: the pre-training method whose model the arm fine-tunes (``None`` for SAC from scratch)"""
     if arm == SCRATCH:
         return None
+    if arm in DATA_ARMS:
+        return DATA_ARMS[arm].method
     return METHOD_ARMS.get(arm, SEMDICE_METHOD)
 
 
@@ -328,6 +394,11 @@ def model_name(domain: str, seed: int, method: str = SEMDICE_METHOD) -> str:
 def pretrained_path(folder: Path, domain: str, seed: int, method: str = SEMDICE_METHOD) -> Path:
     """:return: where the domain's model pre-trained by ``method`` with this seed is cached"""
     return folder / "pretrained" / f"{model_name(domain, seed, method)}.zip"
+
+
+def pretrained_buffer_path(model_path: Path) -> Path:
+    """:return: where the replay buffer of the pre-trained model saved at ``model_path`` lies: beside it"""
+    return model_path.with_name(f"{model_path.stem}_replay_buffer.pkl")
 
 
 def study_tasks(config: FinetuneStudyConfig) -> list[tuple[str, str]]:

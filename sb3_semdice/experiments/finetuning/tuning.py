@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from sb3_semdice.experiments.finetuning import WARM, FinetuneStudyConfig
-from sb3_semdice.experiments.finetuning_report import report_study
-from sb3_semdice.experiments.finetuning_results import normalised_area, run_finetune_study
+from sb3_semdice.experiments.finetuning.config import WARM, FinetuneStudyConfig
+from sb3_semdice.experiments.finetuning.report import report_study
+from sb3_semdice.experiments.finetuning.results import normalised_area, run_finetune_study
 from sb3_semdice.experiments.grid import relative_to, save_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
 

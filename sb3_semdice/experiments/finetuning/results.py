@@ -1,5 +1,5 @@
 """
-The fine-tuning study (:mod:`sb3_semdice.experiments.finetuning`) run end to end, and its results.
+The fine-tuning study (:mod:`sb3_semdice.experiments.finetuning.config`) run end to end, and its results.
 
 Each block reports per task the mean ± std over seeds of the final return and of its expert-normalised score (the
 return over URLB's expert return, :mod:`sb3_semdice.experiments.expert_scores`). Per arm it aggregates over tasks x
@@ -27,7 +27,7 @@ from rliable import library as rly
 from rliable import metrics
 
 from sb3_semdice.experiments.expert_scores import expert_normalized
-from sb3_semdice.experiments.finetuning import (
+from sb3_semdice.experiments.finetuning.config import (
     DEFAULT_ARM,
     SCRATCH,
     WARM,
@@ -39,7 +39,7 @@ from sb3_semdice.experiments.finetuning import (
     run_key,
     study_blocks,
 )
-from sb3_semdice.experiments.finetuning_runs import adopt_pretrained, cache_folder, run_settings, run_study
+from sb3_semdice.experiments.finetuning.runs import adopt_pretrained, cache_folder, run_settings, run_study
 from sb3_semdice.experiments.grid import relative_to, save_json
 
 
@@ -284,7 +284,7 @@ def task_summary(returns: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
 
 def summarise_block(cache: dict[str, Any], block: dict[str, Any], bootstrap: Bootstrap = BOOTSTRAP) -> dict[str, Any]:
     """
-    :param cache: the finished runs, by :func:`~sb3_semdice.experiments.finetuning.run_key`
+    :param cache: the finished runs, by :func:`~sb3_semdice.experiments.finetuning.config.run_key`
     :param block: the block's ``arms``, ``tasks`` ((domain, task) pairs) and ``seeds``
     :param bootstrap: the settings of every interval
     :return: the block's arms, tasks and seeds; ``per_task``: per task and arm its :func:`task_summary`;
@@ -446,7 +446,8 @@ def seconds_per_1k_steps(
     config: FinetuneStudyConfig, pretrain_seconds: dict[str, float], runs: list[dict[str, Any]]
 ) -> dict[str, float]:
     """
-    :param pretrain_seconds: each pre-training's seconds, by :func:`~sb3_semdice.experiments.finetuning.pretrain_key`
+    :param pretrain_seconds: each pre-training's seconds, by
+        :func:`~sb3_semdice.experiments.finetuning.config.pretrain_key`
     :return: the mean wall-clock time of 1000 steps of fine-tuning (its evaluations included) and of each method's
         pre-training (``pretrain`` for SEMDICE's, ``pretrain-apt`` and ``pretrain-cic``)
     """

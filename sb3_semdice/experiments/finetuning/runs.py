@@ -1,6 +1,6 @@
 """
-The fine-tuning study's runs (:mod:`sb3_semdice.experiments.finetuning`): SEMDICE's pre-training or the adoption of
-its saved models, and the fine-tuning runs of every arm, on the grid runner.
+The fine-tuning study's runs (:mod:`sb3_semdice.experiments.finetuning.config`): SEMDICE's pre-training or the
+adoption of its saved models, and the fine-tuning runs of every arm, on the grid runner.
 
 Finished runs are cached in ``<cache_dir>/<fingerprint>/`` (the pre-trained zips and ``runs.json``), where the
 fingerprint hashes the settings that a run's result depends on (:func:`run_settings`): a re-run skips them, so an
@@ -26,6 +26,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.vec_env import VecEnv
 from tqdm import tqdm
 
 from sb3_semdice import SEMDICE
@@ -34,7 +35,8 @@ from sb3_semdice.common.files import atomic_path
 from sb3_semdice.envs import urlb_env_id
 from sb3_semdice.experiments.callbacks import FixedStartsEvaluation, evaluate_from_fixed_starts
 from sb3_semdice.experiments.defaults import EVAL_SEED_OFFSET, semdice_defaults
-from sb3_semdice.experiments.finetuning import (
+from sb3_semdice.experiments.finetuning.config import (
+    DATA_ARMS,
     EXPANSION_ARMS,
     METHOD_ARMS,
     METHOD_NAMES,
@@ -44,10 +46,13 @@ from sb3_semdice.experiments.finetuning import (
     FinetuneStudyConfig,
     arm_label,
     arm_method,
+    arm_prior_data,
     arm_warm_start,
     model_name,
     pretrain_key,
+    pretrained_buffer_path,
     pretrained_path,
+    recorded_prior_data,
     recorded_warm_start,
     run_key,
 )
@@ -111,22 +116,28 @@ def pretrain(
     domain: str, seed: int, config: FinetuneStudyConfig, path: Path, method: str, progress: tqdm
 ) -> dict[str, float]:
     """
-    Pre-train SEMDICE (or, for their arms, APT or CIC: :func:`baseline_config`) reward-free on the domain and save it.
+    Pre-train SEMDICE (or, for their arms, APT or CIC: :func:`baseline_config`) reward-free on the domain and save it,
+    its replay buffer (with each transition's physics state, for the data hand-off) beside it
+    (:func:`~sb3_semdice.experiments.finetuning.config.pretrained_buffer_path`). Keeping the states changes no weight.
 
     :return: the wall-clock ``seconds`` it took
     """
     start = time.perf_counter()
     env = make_vec_env(urlb_env_id(domain, "pretrain"), seed=seed)
+    keep_states = {"replay_buffer_kwargs": {"store_physics_states": True}}
     model: SEMDICE | APT | CIC
     if method == SEMDICE_METHOD:
         policy_kwargs = {**network_kwargs(config), "state_net_arch": network_kwargs(config)["net_arch"]}
         kwargs = common_kwargs(config, config.pretrain_steps, seed)
-        model = SEMDICE("MlpPolicy", env, policy_kwargs=policy_kwargs, **kwargs)
+        model = SEMDICE("MlpPolicy", env, policy_kwargs=policy_kwargs, **kwargs, **keep_states)
     else:
         # A copy: SB3 writes into the policy_kwargs it is given.
         kwargs = copy.deepcopy(baseline_config(config, method))
-        model = ALGORITHMS[method]("MlpPolicy", env, seed=seed, device=config.device, **kwargs)
+        model = ALGORITHMS[method]("MlpPolicy", env, seed=seed, device=config.device, **kwargs, **keep_states)
     model.learn(config.pretrain_steps, callback=ProgressCallback(progress))
+    # The buffer first: a model that exists is one whose pre-training is complete.
+    with atomic_path(pretrained_buffer_path(path), suffix=".pkl") as temporary:
+        model.save_replay_buffer(temporary)
     with atomic_path(path, suffix=".zip") as temporary:
         model.save(temporary)
     env.close()
@@ -236,6 +247,13 @@ def finetune(
     model: OffPolicyAlgorithm
     if arm == SCRATCH:
         model = SAC("MlpPolicy", env, policy_kwargs=network_kwargs(config), **kwargs)
+    elif arm in DATA_ARMS:
+        path = pretrained_path(folder, domain, seed, DATA_ARMS[arm].method)
+        model = make_finetune_model(
+            "sac", env, path, warm_start=arm_warm_start(arm, config.warm_start) or False,
+            prior_buffer=pretrained_buffer_path(path), prior_data=arm_prior_data(arm),
+            copy_actor=DATA_ARMS[arm].copy_actor, **kwargs,
+        )  # fmt: skip
     elif arm in EXPANSION_ARMS:
         path = pretrained_path(folder, domain, seed)
         model = make_finetune_model("sac", env, path, expansion=EXPANSION_ARMS[arm], **kwargs)
@@ -246,11 +264,15 @@ def finetune(
     episodes = config.eval_episodes[domain]
     eval_seed = seed + EVAL_SEED_OFFSET
     initial_return = evaluate_from_fixed_starts(model, eval_env, episodes, eval_seed)
-    evaluations = FixedStartsEvaluation(eval_env, episodes, config.eval_every, eval_seed)
-    model.learn(config.finetune_steps, callback=[evaluations, ProgressCallback(progress)])
+    if arm in DATA_ARMS and DATA_ARMS[arm].offline_only:
+        timesteps, later_returns = train_offline_only(model, config, eval_env, episodes, eval_seed, progress)
+    else:
+        evaluations = FixedStartsEvaluation(eval_env, episodes, config.eval_every, eval_seed)
+        model.learn(config.finetune_steps, callback=[evaluations, ProgressCallback(progress)])
+        timesteps, later_returns = evaluations.timesteps, evaluations.returns
     env.close()
     eval_env.close()
-    returns = [initial_return, *evaluations.returns]
+    returns = [initial_return, *later_returns]
     seconds = time.perf_counter() - start
     progress.write(f"{domain} {task}, {arm_label(arm)}, seed {seed}: final return {returns[-1]:.1f} ({seconds:.0f} s)")
     return {
@@ -259,7 +281,8 @@ def finetune(
         "arm": arm,
         "seed": seed,
         "warm_start": recorded_warm_start(arm, config.warm_start),
-        "timesteps": [0, *evaluations.timesteps],
+        "prior_data": recorded_prior_data(arm),
+        "timesteps": [0, *timesteps],
         "returns": returns,
         "final_return": returns[-1],
         "seconds": seconds,
@@ -269,12 +292,37 @@ def finetune(
     }
 
 
+def train_offline_only(
+    model: OffPolicyAlgorithm, config: FinetuneStudyConfig, eval_env: VecEnv, episodes: int, seed: int, progress: tqdm
+) -> tuple[list[int], list[float]]:
+    """
+    The offline-only arm: at each evaluation point ``t`` the model has had the updates that an online arm has had by
+    env step ``t`` (its offline warm-up, then one per ``train_freq`` steps after ``learning_starts``), all on the
+    prior data, and no env step.
+
+    :return: the evaluation points (in the online arms' env steps) and the returns there
+    """
+    prior_data = getattr(model, "prior_data", None)
+    offline_updates = 0 if prior_data is None else prior_data.offline_updates
+    timesteps = list(range(config.eval_every, config.finetune_steps + 1, config.eval_every))
+    returns, done = [], 0
+    for step in timesteps:
+        due = offline_updates + max(0, step - config.learning_starts) // config.train_freq
+        model.train_offline(due - done)  # type: ignore[attr-defined]
+        done = due
+        returns.append(evaluate_from_fixed_starts(model, eval_env, episodes, seed))
+        progress.update(config.eval_every)
+    return timesteps, returns
+
+
 def is_done(
     cache: dict[str, Any], domain: str, task: str, arm: str, seed: int, base: dict[str, Any] | None = None
 ) -> bool:
     """:return: whether the cache holds the run, made with the arm's current warm start (``base``: ``--warm-start``)"""
     run = cache.get(run_key(domain, task, arm, seed))
     if run is None:
+        return False
+    if run.get("prior_data") != recorded_prior_data(arm):
         return False
     recorded, current = run.get("warm_start"), recorded_warm_start(arm, base)
     if recorded is None or current is None:
