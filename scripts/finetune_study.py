@@ -34,6 +34,7 @@ from typing import Any
 from sb3_semdice.envs import DOMAINS
 from sb3_semdice.experiments.finetuning.config import (
     ARMS,
+    DEFAULT_ARM,
     WARM,
     FinetuneStudyConfig,
     add_budget_arguments,
@@ -41,6 +42,7 @@ from sb3_semdice.experiments.finetuning.config import (
     parse_task_id,
     parse_warm_start,
 )
+from sb3_semdice.experiments.finetuning.default_rule import apply_default_rule, describe_rule_result
 from sb3_semdice.experiments.finetuning.report import report_study
 from sb3_semdice.experiments.finetuning.results import run_finetune_study
 
@@ -84,6 +86,11 @@ def parse_args(argv: list[str] | None) -> tuple[FinetuneStudyConfig, argparse.Na
     parser.add_argument("--figure", type=Path, default=Path("benchmarks/finetune_study.png"))
     parser.add_argument("--rst", type=Path, help="also write the tables as reST there, for the docs to include")
     parser.add_argument(
+        "--choose-default", nargs="+", metavar="ARM", choices=ARMS,
+        help=f"apply the rule for the default hand-off (docs/benchmarks/data_handoff.rst) to these arms of --arms, "
+        f"against {DEFAULT_ARM}, and record the outcome in --out",
+    )  # fmt: skip
+    parser.add_argument(
         "--cache-dir", type=Path, default=ROOT / "benchmarks" / "finetune_cache",
         help="models and finished runs (the runs are committed, the models are not: a fresh clone resumes)",
     )  # fmt: skip
@@ -124,6 +131,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """
     config, args = parse_args(argv)
     results = run_finetune_study(config, ROOT)
+    if args.choose_default:
+        candidates = list(dict.fromkeys([DEFAULT_ARM, *args.choose_default]))
+        results["default_rule"] = apply_default_rule(results["blocks"]["main"], candidates, DEFAULT_ARM)
+        print(describe_rule_result(results["default_rule"]))
     report_study(results, args.out, args.figure, args.rst)
     return results
 

@@ -381,3 +381,39 @@ def test_study_fine_tuning_fails_with_its_pretraining_and_the_rest_is_cached(tmp
         _command_main("finetune_study")(argv)
     (folder,) = (tmp_path / "cache").iterdir()
     assert set(load_json(folder / "runs.json")) == {"walker/stand/scratch/seed0"}
+
+
+class _ListQueue:
+    def __init__(self) -> None:
+        self.items: list = []
+
+    def put_nowait(self, item) -> None:
+        self.items.append(item)
+
+
+def test_a_ray_workers_progress_goes_to_the_driver_in_batches():
+    queue = _ListQueue()
+    progress = grid.RemoteProgress(queue, index=3, interval=3600.0)
+    progress.update(5)
+    progress.update(2)
+    # Within the interval the counts wait, and a flush sends them at once.
+    assert queue.items == []
+    progress.flush()
+    assert queue.items == [(3, 7)]
+    eager = grid.RemoteProgress(queue, index=4, interval=0.0)
+    eager.update(1)
+    assert queue.items[-1] == (4, 1)
+
+
+def _count_steps(steps: int, progress) -> dict[str, int]:
+    for _ in range(steps):
+        progress.update(1)
+    return {"steps": steps}
+
+
+def test_the_grid_bar_counts_each_run_exactly_once_on_ray(local_ray, tmp_path):
+    # A run that counts more than it is worth is settled to its own steps when it ends.
+    runs = [GridRun("a", "a", _count_steps, (7,), steps=5), GridRun("b", "b", _count_steps, (3,), steps=3)]
+    with tqdm(total=8, file=io.StringIO()) as progress:
+        assert run_grid(runs, tmp_path / "runs.json", progress, workers=2) == []
+        assert progress.n == 8

@@ -6,6 +6,7 @@ run.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import asdict, replace
@@ -25,12 +26,14 @@ from sb3_semdice.experiments.finetuning import config as study
 from sb3_semdice.experiments.finetuning import results as finetuning_results
 from sb3_semdice.experiments.finetuning import runs
 from sb3_semdice.experiments.finetuning.config import FinetuneStudyConfig
+from sb3_semdice.experiments.finetuning.default_rule import apply_default_rule
 from sb3_semdice.experiments.finetuning.report import (
     arm_colours,
     describe_checks,
     plot_profiles,
     profile_path,
     report_study,
+    write_rst,
 )
 from sb3_semdice.experiments.finetuning.results import (
     Bootstrap,
@@ -681,3 +684,32 @@ def test_the_study_pre_trains_apt_and_cic_with_semdices_budget(tmp_path, few_res
     assert not (folder / "pretrained" / "walker_seed0.zip").exists()
     apt = next(run for run in results["runs"] if run["arm"] == "apt")
     assert apt["warm_start"] == study.recorded_warm_start(DEFAULT)
+
+
+def test_the_data_arms_hand_on_each_pre_trainings_relabelled_buffer(tmp_path, few_resamples, monkeypatch, capsys):
+    # A short offline warm-up: the arms' settings are the study's, their sizes this test's.
+    monkeypatch.setattr(study, "DATA_HANDOFF", study.PriorData(prior_fraction=0.5, offline_updates=20))
+    arms = ["scratch", "warm-anchor", "semdice+data", "data", "offline", "semdice+data-warmup"]
+    config = _config(tmp_path, None, arms=arms, ablation_arms=[])
+    results = _study(config, tmp_path)
+    (folder,) = (tmp_path / "cache").iterdir()
+    assert (folder / "pretrained" / "walker_seed0_replay_buffer.pkl").exists()
+    by_arm = {run["arm"]: run for run in results["runs"]}
+    assert by_arm["semdice+data"]["prior_data"] == {"prior_fraction": 0.5, "offline_updates": 20}
+    assert by_arm["semdice+data-warmup"]["prior_data"]["offline_updates"] == 0
+    assert by_arm["data"]["warm_start"] is None and by_arm["semdice+data"]["warm_start"] is not None
+    # Step 0: the pre-trained actor, or SAC's own fresh one; the offline arm is evaluated where the others are.
+    assert by_arm["semdice+data"]["returns"][0] == by_arm["warm-anchor"]["returns"][0]
+    assert by_arm["data"]["returns"][0] == by_arm["offline"]["returns"][0] == by_arm["scratch"]["returns"][0]
+    assert by_arm["offline"]["timesteps"] == by_arm["scratch"]["timesteps"] == [0, 150, 300]
+    assert set(results["coverage"]) == {"walker_seed0"} and math.isfinite(results["coverage"]["walker_seed0"])
+    rule = apply_default_rule(results["blocks"]["main"], ["warm-anchor", "semdice+data", "data"], "warm-anchor")
+    assert rule["default"] in ("warm-anchor", "semdice+data", "data")
+    assert set(rule["arms"]) == {"warm-anchor", "semdice+data", "data"}
+    # A data arm whose run was made with other prior-data settings is redone.
+    cache = load_json(folder / "runs.json")
+    stale = {**cache["walker/stand/semdice+data/seed0"], "prior_data": {"prior_fraction": 0.5, "offline_updates": 9}}
+    assert not runs.is_done({"walker/stand/semdice+data/seed0": stale}, "walker", "stand", "semdice+data", 0)
+    write_rst(results, tmp_path / "tables.rst")
+    assert ".. list-table::" in (tmp_path / "tables.rst").read_text()
+    assert "SEMDICE data alone, offline" in (tmp_path / "tables.rst").read_text()

@@ -121,6 +121,8 @@ def _concatenate(first: ReplayBufferSamples, second: ReplayBufferSamples) -> Rep
     for one, other in zip(first, second, strict=True):
         if one is None and other is None:
             fields.append(None)
+        elif one is None or other is None:
+            raise ValueError("The prior and the own batch have different fields: build both with SB3's ReplayBuffer.")
         else:
             fields.append(th.cat([one, other]))
     return type(first)(*fields)

@@ -16,6 +16,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from tqdm import tqdm
 
@@ -151,15 +152,17 @@ def relabel(
         rewards = np.asarray(reward_fn(data["observations"], data["actions"], data["next_observations"]))
         if rewards.shape not in ((count,), (count, 1)):
             raise ValueError(f"reward_fn returned rewards of shape {rewards.shape}; expected ({count},), one each.")
-    buffer_class = DictReplayBuffer if isinstance(buffer, DictReplayBuffer) else ReplayBuffer
-    relabelled = buffer_class(
-        count,
-        buffer.observation_space,
-        buffer.action_space,
-        device=device,
-        n_envs=1,
-        handle_timeout_termination=buffer.handle_timeout_termination,
-    )
+    settings: dict[str, Any] = {
+        "device": device,
+        "n_envs": 1,
+        "handle_timeout_termination": buffer.handle_timeout_termination,
+    }
+    relabelled: ReplayBuffer | DictReplayBuffer
+    if isinstance(buffer, DictReplayBuffer):
+        assert isinstance(buffer.observation_space, spaces.Dict)
+        relabelled = DictReplayBuffer(count, buffer.observation_space, buffer.action_space, **settings)
+    else:
+        relabelled = ReplayBuffer(count, buffer.observation_space, buffer.action_space, **settings)
     _fill(relabelled, data, rewards.reshape(count).astype(np.float32))
     return relabelled
 

@@ -7,7 +7,7 @@ or as Ray tasks, with every finished run merged at once into a JSON cache that s
   Ray of ``workers`` CPUs started for the grid, on the cluster at ``ray_address``, or on the Ray that
   the caller already initialised. Workers return their results; only this process writes the cache.
 
-Either way a run starts as soon as the runs it waits on (:attr:`GridRun.after`) have finished, and a run that
+Either way a run starts as soon as the runs it waits on (:class:`GridRun`'s ``after``) have finished, and a run that
 raises is retried once (unless it raises :class:`PermanentRunError`) and, if it fails again, reported while the rest
 of the grid goes on, less the runs that wait on it; an interrupted grid loses only its unfinished runs, and a
 cache found corrupt when a run is merged in loses nothing (:func:`merge_json`). One progress bar counts the grid's
@@ -19,6 +19,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import time
 import traceback
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -28,6 +29,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from filelock import FileLock
 from tqdm import tqdm
 
@@ -49,7 +51,8 @@ class GridRun:
     :param key: its key in the cache
     :param name: what the progress bar and the failure report call it
     :param function: called as ``function(*args, progress)``, returns the run's (JSON-able) result. On Ray it
-        must be picklable (a module-level function) and ``progress`` is a disabled bar.
+        must be picklable (a module-level function) and ``progress`` a :class:`RemoteProgress` (``update``, ``write``
+        and ``set_postfix_str`` of tqdm's), whose counts advance the driver's bar while the run goes on.
     :param args: the positional arguments of ``function``; the progress bar comes after them
     :param steps: the progress it counts for (e.g. its env steps)
     :param after: the keys of earlier runs of the grid whose results it needs (e.g. the pre-training of the model
@@ -87,9 +90,26 @@ def load_json(path: Path) -> dict[str, Any]:
     return data
 
 
+def _json_value(value: Any) -> Any:
+    """
+    ``json.dumps``'s fallback: a NumPy scalar or array (a run's ``np.float32`` mean, say) as the Python number or list
+    it holds.
+
+    :raises TypeError: For anything else JSON cannot hold, naming its type.
+    """
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(
+        f"A {type(value).__name__} cannot be written to JSON: return numbers, strings, lists and dicts of them."
+    )
+
+
 def save_json(path: Path, data: Any) -> None:
-    """Write ``data`` through :func:`~sb3_semdice.common.files.atomic_write_text`: never half a file."""
-    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    """
+    Write ``data`` through :func:`~sb3_semdice.common.files.atomic_write_text`: never half a file. NumPy scalars and
+    arrays are written as the numbers they hold.
+    """
+    atomic_write_text(path, json.dumps(data, indent=1, default=_json_value) + "\n")
 
 
 def merge_json(path: Path, entries: dict[str, Any]) -> dict[str, Any]:
@@ -138,10 +158,52 @@ def ray_available() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
-def _call(function: Callable[..., Any], args: tuple[Any, ...]) -> Any:
-    """Run one grid run in a Ray worker, which has no progress bar of its own to advance."""
-    with tqdm(disable=True) as progress:
+class RemoteProgress:
+    """
+    A Ray worker's stand-in for the grid's progress bar: what a run counts (its env steps) goes to the driver through
+    a queue, a batch at most every ``interval`` seconds, so that the grid's bar advances while the run goes on.
+
+    :param queue: where the counts go, as ``(index, steps)``: a ``ray.util.queue.Queue`` (or anything with
+        ``put_nowait``)
+    :param index: the run's index in the grid
+    :param interval: the least seconds between two batches
+    """
+
+    def __init__(self, queue: Any, index: int, interval: float = 1.0) -> None:
+        self.queue = queue
+        self.index = index
+        self.interval = interval
+        self._pending = 0
+        self._sent = time.monotonic()
+
+    def update(self, n: int = 1) -> None:
+        """Count ``n`` more steps of the run."""
+        self._pending += n
+        if time.monotonic() - self._sent >= self.interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send what is counted and not yet sent."""
+        if self._pending:
+            self.queue.put_nowait((self.index, self._pending))
+            self._pending = 0
+        self._sent = time.monotonic()
+
+    def write(self, text: str) -> None:
+        """Print a line (Ray forwards a worker's output to the driver)."""
+        print(text, flush=True)
+
+    def set_postfix_str(self, text: str) -> None:
+        """The driver's bar names the runs; a worker's name changes nothing."""
+
+
+def _call(function: Callable[..., Any], args: tuple[Any, ...], queue: Any, index: int) -> Any:
+    """Run one grid run in a Ray worker, counting its steps into the driver's progress bar as it goes."""
+    progress = RemoteProgress(queue, index)
+    try:
         return function(*args, progress)
+    finally:
+        progress.flush()
 
 
 @contextmanager
@@ -264,8 +326,24 @@ def _run_serially(runs: Sequence[GridRun], cache: Path, progress: tqdm) -> list[
 
 
 def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) -> list[GridRun]:
+    from ray.util.queue import Queue
+
     # Retried here, not by Ray, so that both backends retry the same way.
     task = ray.remote(num_cpus=1, max_retries=0)(_call)
+    counts = Queue()
+    # The steps each run in flight has counted so far, which its end replaces by exactly its own steps.
+    counted = dict.fromkeys(range(len(runs)), 0)
+
+    def drain() -> None:
+        for index, steps in counts.get_nowait_batch(counts.qsize()):
+            counted[index] += steps
+            progress.update(steps)
+
+    def settle(index: int, steps: int) -> None:
+        drain()
+        progress.update(steps - counted[index])
+        counted[index] = 0
+
     attempts = dict.fromkeys(range(len(runs)), 0)
     in_flight: dict[Any, int] = {}
     waiting = list(range(len(runs)))
@@ -274,7 +352,7 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
 
     def submit(index: int) -> None:
         attempts[index] += 1
-        in_flight[task.remote(runs[index].function, runs[index].args)] = index
+        in_flight[task.remote(runs[index].function, runs[index].args, counts, index)] = index
 
     def submit_ready() -> None:
         failed_keys = {run.key for run in failed}
@@ -292,7 +370,11 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
 
     submit_ready()
     while in_flight:
-        (done,), _ = ray.wait(list(in_flight), num_returns=1)
+        ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=1.0)
+        drain()
+        if not ready:
+            continue
+        (done,) = ready
         index = in_flight.pop(done)
         run = runs[index]
         try:
@@ -301,6 +383,8 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
             gives_up = _gives_up(error, attempts[index])
             _report(progress, run, attempts[index], gives_up, str(error))
             if not gives_up:
+                # A failed attempt's partial progress does not count.
+                settle(index, 0)
                 submit(index)
                 continue
             failed.append(run)
@@ -308,7 +392,7 @@ def _run_on_ray(ray: Any, runs: Sequence[GridRun], cache: Path, progress: tqdm) 
             merge_json(cache, {run.key: result})
             finished.add(run.key)
             progress.set_postfix_str(run.name)
-        progress.update(run.steps)
+        settle(index, run.steps)
         submit_ready()
     return failed
 

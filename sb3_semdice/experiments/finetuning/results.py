@@ -26,21 +26,28 @@ import numpy as np
 from rliable import library as rly
 from rliable import metrics
 
+from sb3_semdice.envs import urlb_env_id
+from sb3_semdice.evaluation import buffer_state_entropy
 from sb3_semdice.experiments.expert_scores import expert_normalized
 from sb3_semdice.experiments.finetuning.config import (
+    DATA_ARMS,
     DEFAULT_ARM,
     SCRATCH,
     WARM,
     FinetuneStudyConfig,
     arm_method,
     grid_runs,
+    model_name,
     pretrain_key,
+    pretrained_buffer_path,
+    pretrained_path,
     recorded_warm_start,
     run_key,
     study_blocks,
 )
 from sb3_semdice.experiments.finetuning.runs import adopt_pretrained, cache_folder, run_settings, run_study
 from sb3_semdice.experiments.grid import relative_to, save_json
+from sb3_semdice.finetune import load_prior_buffer
 
 
 @dataclass(frozen=True)
@@ -81,7 +88,8 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
     :return: the results: the ``config`` (the run settings, ``pretrained_dir``, the blocks, the device and the
         bootstrap's settings), each arm's ``warm_starts``, ``seconds_per_1k_steps``, ``pretrain_seconds``, the
         ``blocks``' summaries (:func:`summarise_block`; the main one also names the ``default_arm``), the main
-        block's goal ``checks`` and every one of the ``runs``
+        block's goal ``checks``, the ``coverage`` of the data arms' buffers (:func:`buffer_coverage`) and every one
+        of the ``runs``
     """
     # Nothing here renders; dm-control reads MUJOCO_GL when the first environment is made.
     os.environ.setdefault("MUJOCO_GL", "disable")
@@ -113,8 +121,25 @@ def run_finetune_study(config: FinetuneStudyConfig, root: Path) -> dict[str, Any
         "pretrain_seconds": pretrain_seconds,
         "blocks": summaries,
         "checks": check_goals(summaries["main"]),
+        "coverage": buffer_coverage(folder, grid),
         "runs": runs,
     }
+
+
+def buffer_coverage(folder: Path, grid: list[tuple[str, str, str, int]]) -> dict[str, float]:
+    """
+    The coverage of every pre-training buffer that a data arm of the grid fine-tunes with: the state entropy of its
+    states (:func:`~sb3_semdice.evaluation.buffer_state_entropy`, the URLB benchmark's estimator and units).
+
+    :param folder: the study's cache folder, holding the pre-trained models and their buffers
+    :return: the entropy of each buffer, by :func:`~sb3_semdice.experiments.finetuning.config.model_name`
+    """
+    models = sorted({(domain, seed, DATA_ARMS[arm].method) for domain, _, arm, seed in grid if arm in DATA_ARMS})
+    coverage = {}
+    for domain, seed, method in models:
+        buffer = load_prior_buffer(pretrained_buffer_path(pretrained_path(folder, domain, seed, method)))
+        coverage[model_name(domain, seed, method)] = buffer_state_entropy(buffer, urlb_env_id(domain, "pretrain"))
+    return coverage
 
 
 def block_curves(cache: dict[str, Any], block: dict[str, Any], arm: str) -> list[np.ndarray]:

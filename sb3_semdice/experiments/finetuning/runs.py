@@ -124,7 +124,7 @@ def pretrain(
     """
     start = time.perf_counter()
     env = make_vec_env(urlb_env_id(domain, "pretrain"), seed=seed)
-    keep_states = {"replay_buffer_kwargs": {"store_physics_states": True}}
+    keep_states: dict[str, Any] = {"replay_buffer_kwargs": {"store_physics_states": True}}
     model: SEMDICE | APT | CIC
     if method == SEMDICE_METHOD:
         policy_kwargs = {**network_kwargs(config), "state_net_arch": network_kwargs(config)["net_arch"]}
@@ -223,8 +223,13 @@ def adopt_pretrained(config: FinetuneStudyConfig, folder: Path, needed: list[Pre
                 f"error: {source} has hidden layers {net_arch}, not --net-width {config.net_width}'s "
                 f"{network_kwargs(config)['net_arch']}: pass the --net-width it was pre-trained with."
             )
-        # Whole or not at all: the study takes a model that is there for a finished one.
-        with atomic_path(pretrained_path(folder, domain, seed, method), suffix=".zip") as temporary:
+        # The data arms' buffer first, where the pre-training saved one: the study takes a model that is there for a
+        # finished one, whole or not at all.
+        buffer, target = pretrained_buffer_path(source), pretrained_path(folder, domain, seed, method)
+        if buffer.exists():
+            with atomic_path(pretrained_buffer_path(target), suffix=".pkl") as temporary:
+                shutil.copyfile(buffer, temporary)
+        with atomic_path(target, suffix=".zip") as temporary:
             shutil.copyfile(source, temporary)
 
 
