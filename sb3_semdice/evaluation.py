@@ -57,6 +57,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 from sb3_semdice.baselines import CIC, RandomPolicy
 from sb3_semdice.common.density import kozachenko_leonenko_entropy
 from sb3_semdice.common.files import atomic_path
+from sb3_semdice.common.spaces import check_same_spaces
 from sb3_semdice.common.validation import is_int
 
 DEFAULT_N_STATES = 10_000
@@ -409,6 +410,48 @@ def state_entropy(
     return kozachenko_leonenko_entropy(th.from_numpy(scaled), k=k)
 
 
+def buffer_state_entropy(
+    buffer: Any,
+    env: gym.Env | str,
+    n_states: int = DEFAULT_N_STATES,
+    k: int = DEFAULT_K,
+    scale: ScaleSpec = None,
+    seed: int = 0,
+) -> float:
+    """
+    The coverage of a replay buffer: the Kozachenko-Leonenko entropy (nats) of ``n_states`` of its next observations
+    drawn uniformly without replacement, in the same units and with the same estimator as :func:`state_entropy`, so
+    that a buffer's number and a policy's compare.
+
+    :param buffer: an SB3 replay buffer of flat (``Box``) observations, e.g. a pre-training's
+    :param env: the environment (or its id) whose domain's shipped scale applies (see :func:`resolve_scale`)
+    :param n_states: states drawn (all the buffer holds, if fewer)
+    :param k: the estimator's neighbour
+    :param scale: as :func:`state_entropy`'s
+    :param seed: seed of the draw
+    :return: the entropy estimate
+    :raises ValueError: for a Dict buffer, or one holding no more than ``k`` states
+    """
+    _check_sizes(n_states, k)
+    if isinstance(buffer.next_observations, dict):
+        raise ValueError("buffer_state_entropy measures flat observations, not a Dict buffer's.")
+    rows = np.arange(buffer.buffer_size if buffer.full else buffer.pos)
+    states = buffer.next_observations[rows].reshape(-1, buffer.next_observations.shape[-1]).astype(np.float64)
+    if len(states) <= k:
+        raise ValueError(f"The buffer holds {len(states)} states, which k={k} neighbours need more than.")
+    chosen = np.random.default_rng(seed).choice(len(states), size=min(n_states, len(states)), replace=False)
+    owns_env = isinstance(env, str)
+    made = _make_env(env)
+    try:
+        named_scale(scale, made)
+        scaled = states[chosen] / resolve_scale(scale, made, states.shape[1])
+    finally:
+        if owns_env:
+            made.close()
+    _check_distinct(scaled, k)
+    return kozachenko_leonenko_entropy(th.from_numpy(scaled), k=k)
+
+
 class SkillPolicy:
     """
     A CIC model behind SB3's ``predict``, acting under the skills a measurement asks for: with ``skill=None`` as in
@@ -512,15 +555,27 @@ def _check_spaces(eval_env: gym.Env, model: Any, role: str) -> None:
 
     :param role: What the environment is, for the message (e.g. ``"EntropyEvalCallback's evaluation environment"``).
     """
-    for name in ("observation", "action"):
-        mine, theirs = getattr(eval_env, f"{name}_space"), getattr(model, f"{name}_space")
-        # SB3 trains on channel-first images (VecTransposeImage) and its predict transposes a channel-last one.
-        transposed = is_image_space(mine) and VecTransposeImage.transpose_space(mine) == theirs
-        if mine != theirs and not transposed:
-            raise ValueError(
-                f"{role} {env_name(eval_env)} has the {name} space {mine}, "
-                f"the model's is {theirs}: evaluate on an environment like the one the model trains on."
-            )
+    check_same_spaces(
+        "the model",
+        (model.observation_space, model.action_space),
+        "the environment",
+        (eval_env.observation_space, eval_env.action_space),
+        refused=f"{role} {env_name(eval_env)} does not fit the model",
+        fix="Evaluate on an environment like the one the model trains on.",
+        same=_same_or_transposed,
+    )
+
+
+def _same_or_transposed(model_space: spaces.Space, env_space: spaces.Space) -> bool:
+    """
+    :return: Whether the spaces are equal, or the env's are the channel-last images of the model's channel-first ones:
+        SB3 trains on channel-first images (VecTransposeImage), and its predict transposes a channel-last one.
+    """
+    if model_space == env_space:
+        return True
+    if not (isinstance(env_space, spaces.Box) and is_image_space(env_space)):
+        return False
+    return VecTransposeImage.transpose_space(env_space) == model_space
 
 
 class EntropyEvalCallback(BaseCallback):

@@ -206,3 +206,24 @@ def test_shipped_random_policy_entropy_reproduces():
             None, entry["env_id"], n_states=reference["n_states"], k=reference["k"], seed=reference["seed"]
         )
         assert value == pytest.approx(reference["value"], abs=1e-3)
+
+
+def test_a_buffers_coverage_is_the_entropy_of_its_states():
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from sb3_semdice.evaluation import buffer_state_entropy
+
+    box = gym.spaces.Box(0, 1, (2,), np.float32)
+    buffer = ReplayBuffer(4000, box, gym.spaces.Box(-1, 1, (1,), np.float32), device="cpu")
+    rng = np.random.default_rng(0)
+    for _ in range(4000):
+        state = rng.uniform(0, 1, (1, 2))
+        buffer.add(state, state, np.zeros((1, 1)), np.zeros(1), np.zeros(1), [{}])
+    # The uniform distribution on the unit square has entropy log(1) = 0; on a square of side 2, log 4.
+    assert buffer_state_entropy(buffer, "Pendulum-v1", scale="none") == pytest.approx(0.0, abs=0.1)
+    assert buffer_state_entropy(buffer, "Pendulum-v1", scale=[0.5, 0.5]) == pytest.approx(np.log(4), abs=0.1)
+    # A draw of fewer states from it estimates the same.
+    assert buffer_state_entropy(buffer, "Pendulum-v1", n_states=1000, scale="none") == pytest.approx(0.0, abs=0.2)
+    small = ReplayBuffer(5, box, gym.spaces.Box(-1, 1, (1,), np.float32), device="cpu")
+    with pytest.raises(ValueError, match="neighbours need more"):
+        buffer_state_entropy(small, "Pendulum-v1", scale="none")

@@ -181,7 +181,11 @@ def test_entropy_callback_refuses_an_environment_with_other_spaces():
     model = SAC("MlpPolicy", ENV, buffer_size=100, policy_kwargs=dict(net_arch=[8]), seed=0)
     callback = EntropyEvalCallback(eval_env=_EndlessEnv(), eval_freq=10_000, n_states=100, scale="none", verbose=0)
     # At the start of learn, not at the first evaluation 10 000 steps in.
-    with pytest.raises(ValueError, match=r"environment _EndlessEnv has the observation space Box\(-1.0, 1.0, \(2,\)"):
+    message = (
+        r"environment _EndlessEnv does not fit the model: the observation spaces differ \(the model has .*, "
+        r"the environment has Box\(-1.0, 1.0, \(2,\)"
+    )
+    with pytest.raises(ValueError, match=message):
         model.learn(10, callback=callback)
     assert model.num_timesteps == 0
 
@@ -212,6 +216,6 @@ def test_entropy_callback_refuses_arguments_at_construction(kwargs, error, messa
 
 def test_state_entropy_refuses_an_environment_of_other_spaces_naming_both():
     model = SAC("MlpPolicy", ENV, learning_starts=10, policy_kwargs=dict(net_arch=[8]))
-    message = r"The environment MountainCarContinuous-v0 has the observation space .*, the model's is"
+    message = r"The environment MountainCarContinuous-v0 does not fit the model: the observation spaces differ \("
     with pytest.raises(ValueError, match=message):
         state_entropy(model, "MountainCarContinuous-v0", n_states=100, scale="none")
