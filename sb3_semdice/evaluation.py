@@ -51,13 +51,12 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_semdice.baselines import CIC, RandomPolicy
 from sb3_semdice.common.density import kozachenko_leonenko_entropy
 from sb3_semdice.common.files import atomic_path
-from sb3_semdice.common.spaces import check_same_spaces
+from sb3_semdice.common.spaces import check_same_spaces, same_or_transposed
 from sb3_semdice.common.validation import is_int
 
 DEFAULT_N_STATES = 10_000
@@ -562,20 +561,8 @@ def _check_spaces(eval_env: gym.Env, model: Any, role: str) -> None:
         (eval_env.observation_space, eval_env.action_space),
         refused=f"{role} {env_name(eval_env)} does not fit the model",
         fix="Evaluate on an environment like the one the model trains on.",
-        same=_same_or_transposed,
+        same=same_or_transposed,
     )
-
-
-def _same_or_transposed(model_space: spaces.Space, env_space: spaces.Space) -> bool:
-    """
-    :return: Whether the spaces are equal, or the env's are the channel-last images of the model's channel-first ones:
-        SB3 trains on channel-first images (VecTransposeImage), and its predict transposes a channel-last one.
-    """
-    if model_space == env_space:
-        return True
-    if not (isinstance(env_space, spaces.Box) and is_image_space(env_space)):
-        return False
-    return VecTransposeImage.transpose_space(env_space) == model_space
 
 
 class EntropyEvalCallback(BaseCallback):

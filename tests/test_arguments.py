@@ -12,6 +12,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import NStepReplayBuffer
 
 from sb3_semdice import SEMDICE
+from sb3_semdice.common.torch_layers import FlattenDictExtractor
 from sb3_semdice.semdice.arguments import UnsupportedSpaceError
 from tests.helpers import MINIMAL, TINY, EpisodeMarkerEnv
 
@@ -132,7 +133,6 @@ def test_constructor_refuses(kwargs, error, message):
         (dict(alpha="sometimes"), "alpha='sometimes' is not understood"),
         (dict(ent_coef=-0.1), "ent_coef must be > 0"),
         (dict(f_divergence="hellinger"), "Unknown f_divergence 'hellinger'"),
-        (dict(batch_size=6, knn_k=6), "batch_size=6 must exceed knn_k=6"),
         (dict(initial_state="uniform"), "initial_state='uniform'"),
         (dict(knn_dim="manifold"), "knn_dim='manifold' is not one of"),
         (dict(knn_dim=0), "knn_dim must be 'observation' or 'intrinsic' or a positive int, got 0"),
@@ -180,12 +180,12 @@ def test_image_observations_with_mlp_policy_are_refused():
             super().__init__()
             self.observation_space = spaces.Box(0, 255, (32, 32, 3), np.uint8)
 
-    with pytest.raises(UnsupportedSpaceError, match=r"state-based.*images") as raised:
+    with pytest.raises(UnsupportedSpaceError, match=r"FlattenExtractor flattens .*images.*CnnPolicy") as raised:
         SEMDICE("MlpPolicy", ImageEnv(), buffer_size=256)
     assert isinstance(raised.value, (ValueError, AssertionError))
 
 
-def test_dict_image_observations_are_refused():
+def test_dict_image_observations_with_a_flattening_extractor_are_refused():
     class DictImageEnv(EpisodeMarkerEnv):
         def __init__(self):
             super().__init__()
@@ -193,8 +193,13 @@ def test_dict_image_observations_are_refused():
                 {"pixels": spaces.Box(0, 255, (32, 32, 3), np.uint8), "state": spaces.Box(-1, 1, (3,))}
             )
 
-    with pytest.raises(UnsupportedSpaceError, match=r"state-based.*images"):
-        SEMDICE("MultiInputPolicy", DictImageEnv(), buffer_size=256)
+    with pytest.raises(UnsupportedSpaceError, match=r"FlattenDictExtractor flattens .*images.*MultiInputPolicy"):
+        SEMDICE(
+            "MultiInputPolicy",
+            DictImageEnv(),
+            buffer_size=256,
+            policy_kwargs=dict(features_extractor_class=FlattenDictExtractor),
+        )
 
 
 def test_dict_observations_with_mlp_policy_point_to_multi_input_policy():
@@ -221,7 +226,7 @@ def test_zero_gradient_steps_warns_that_nothing_is_trained():
 @pytest.mark.parametrize(
     ("overrides", "error", "message"),
     [
-        (dict(batch_size=4), ValueError, "batch_size=4 must exceed knn_k=6"),
+        (dict(tau=0.01), ValueError, "tau=0.01 is refused: SEMDICE has no target network"),
         (dict(knn_k=0), ValueError, "knn_k must be >= 1"),
         (dict(train_freq=0), ValueError, "train_freq must be a positive int"),
         (dict(gradient_steps=-3), ValueError, "gradient_steps must be >= 1, or -1"),
@@ -238,11 +243,11 @@ def test_load_overrides_are_checked_before_the_model_is_built(tmp_path, override
 
 def test_saved_arguments_are_checked_when_loading(tmp_path):
     model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
-    model.batch_size = 3  # as an edited or foreign zip would hold it
+    model.n_steps = 3  # as an edited or foreign zip would hold it
     model.save(tmp_path / "model")
-    with pytest.raises(ValueError, match="batch_size=3 must exceed knn_k=6"):
+    with pytest.raises(ValueError, match="n_steps=3 is refused: SEMDICE learns from one-step transitions"):
         SEMDICE.load(tmp_path / "model")
-    assert SEMDICE.load(tmp_path / "model", batch_size=32).batch_size == 32
+    assert SEMDICE.load(tmp_path / "model", n_steps=1).n_steps == 1
 
 
 def test_n_step_replay_buffers_are_refused():

@@ -19,6 +19,7 @@ from sb3_semdice.envs import (
     TASKS,
     URLBWrapper,
     make_urlb_env,
+    register_urlb_envs,
     urlb_env_id,
 )
 from sb3_semdice.envs.registration import PRETRAIN
@@ -363,3 +364,52 @@ def test_rgb_array_rendering_with_egl():
         MUJOCO_GL="egl",
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_plugin_entry_point_registers_the_ids_in_a_fresh_interpreter():
+    # What gymnasium 0.29's plugin loader does on `import gymnasium`; gymnasium 1.0 no longer loads plugins.
+    result = _run_python(
+        """
+        import sys
+        from importlib.metadata import entry_points
+        import gymnasium as gym
+        assert "urlb/walker-walk-v0" not in gym.registry or hasattr(gym.envs.registration, "load_plugin_envs")
+        (plugin,) = [ep for ep in entry_points(group="gymnasium.envs") if ep.value.startswith("sb3_semdice.")]
+        assert plugin.name == "__root__", plugin.name
+        plugin.load()()
+        assert gym.spec("urlb/walker-walk-v0").max_episode_steps == 1000
+        assert "dm_control" not in sys.modules
+        """
+    )
+    assert result.returncode == 0, result.stderr
+
+
+def test_ids_work_after_importing_only_gymnasium():
+    # Gymnasium < 1.0 registers the ids through the plugin entry point on import; from 1.0 on, the module-qualified
+    # id imports the package that registers them.
+    result = _run_python(
+        """
+        import warnings
+        import gymnasium as gym
+        plugins = hasattr(gym.envs.registration, "load_plugin_envs")
+        env_id = "urlb/walker-walk-v0" if plugins else "sb3_semdice.envs:urlb/walker-walk-v0"
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            env = gym.make(env_id)
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (24,), obs.shape
+        env.close()
+        # The 15 state-based ids, and each from pixels.
+        assert len([env_id for env_id in gym.registry if env_id.startswith("urlb/")]) == 2 * 15
+        """,
+        MUJOCO_GL="disable",
+    )
+    assert result.returncode == 0, result.stderr
+
+
+def test_registering_twice_keeps_the_ids_without_warnings():
+    spec = gym.spec("urlb/walker-walk-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        register_urlb_envs()
+    assert gym.spec("urlb/walker-walk-v0") is spec

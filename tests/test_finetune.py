@@ -154,8 +154,8 @@ MISMATCHES = {
     "critic net_arch": (lambda: SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": OTHER_CRITIC}), True),
 }
 MESSAGES = {
-    "observation space": r"observation spaces differ: SEMDICE was pre-trained with Box\(.*\(3,\).*\(2,\)",
-    "action space": r"action spaces differ: SEMDICE was pre-trained with Box\(-2\.0, 2\.0.*Box\(-1\.0, 1\.0",
+    "observation space": r"observation spaces differ \(the pre-trained SEMDICE model has Box\(.*\(3,\).*\(2,\)",
+    "action space": r"action spaces differ \(the pre-trained SEMDICE model has Box\(-2\.0, 2\.0.*Box\(-1\.0, 1\.0",
     "TD3's default net_arch": r"net_arch differs: SEMDICE's is \[32, 32\], the TD3 model's \[400, 300\]\. "
     r"Pass policy_kwargs=dict\(net_arch=\[32, 32\]\)",
     "activation": r"activation_fn differs: SEMDICE's is ReLU, the SAC model's Tanh\. "
@@ -225,13 +225,13 @@ BAD_HAND_OFF_ARGUMENTS = {
     "env of another domain": (
         dict(env="MountainCarContinuous-v0"),
         ValueError,
-        r"observation spaces differ: SEMDICE was pre-trained with Box\(.*\(3,\).*, the SAC model's environment has "
-        r"Box\(.*\(2,\)",
+        r"observation spaces differ \(the pre-trained SEMDICE model has Box\(.*\(3,\).*, "
+        r"the SAC model's environment has Box\(.*\(2,\)",
     ),
     "env with discrete actions": (
         dict(env=gym.make("CartPole-v1")),
         ValueError,
-        r"action spaces differ: SEMDICE was pre-trained with Box\(-2\.0, 2\.0.*environment has Discrete\(2\)",
+        r"action spaces differ \(the pre-trained SEMDICE model has Box\(-2\.0, 2\.0.*environment has Discrete\(2\)",
     ),
 }
 

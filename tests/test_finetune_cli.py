@@ -250,3 +250,15 @@ def test_algorithm_kwargs_turn_an_entry_into_the_algorithms_arguments():
         algorithm_kwargs({"noise_type": "uniform"}, box)
     with pytest.raises(ValueError, match="noise_type adds noise to continuous actions"):
         algorithm_kwargs({"noise_type": "normal"}, spaces.Discrete(3))
+
+
+def test_cli_sets_the_threads_and_warns_when_too_short_to_update(semdice_zip, tmp_path, monkeypatch):
+    threads: list[int] = []
+    monkeypatch.setattr(cli.torch, "set_num_threads", threads.append)
+    argv = ["--pretrained", str(semdice_zip), "--env", "Pendulum-v1", "--eval-freq", "100", "--eval-episodes", "1"]
+    with pytest.warns(UserWarning, match=r"-n/--n-timesteps 50 ends before any update: .*learning_starts=100 steps"):
+        main([*argv, "-n", "50", "--num-threads", "1", "-f", str(tmp_path)])
+    assert threads == [1]
+    assert SAC.load(tmp_path / "final_model.zip").num_timesteps == 50
+    with pytest.raises(SystemExit, match="--num-threads must be >= 1, got 0"):
+        main([*argv, "--num-threads", "0", "-f", str(tmp_path)])

@@ -713,3 +713,16 @@ def test_the_data_arms_hand_on_each_pre_trainings_relabelled_buffer(tmp_path, fe
     write_rst(results, tmp_path / "tables.rst")
     assert ".. list-table::" in (tmp_path / "tables.rst").read_text()
     assert "SEMDICE data alone, offline" in (tmp_path / "tables.rst").read_text()
+
+
+def test_keywords_added_after_the_cached_runs_leave_their_configuration_while_at_their_defaults():
+    from sb3_semdice.experiments import defaults
+    from sb3_semdice.semdice.policies import SEMDICEPolicy
+
+    configuration = defaults.semdice_defaults()
+    for cls, neutral in (("SEMDICE", SEMDICE), ("SEMDICEPolicy", SEMDICEPolicy)):
+        for name, value in defaults.NEUTRAL_ADDITIONS[cls].items():
+            # Left out only while the class default is the value that does what the cached runs did.
+            assert defaults.class_defaults(neutral)[name] == value, name
+            assert name not in configuration[cls]
+    assert configuration["SEMDICE"]["alpha"] == 0.5 and "knn_k" in configuration["SEMDICE"]

@@ -179,7 +179,7 @@ def test_skills_and_mismatches_are_refused_naming_the_method(apt, cic):
         make_finetune_model("sac", "Pendulum-v1", apt, skill=0.5)
     with pytest.raises(ValueError, match=r"skill must be a finite float or an array of shape \(4,\)"):
         make_finetune_model("sac", "Pendulum-v1", cic, skill=np.zeros(3))
-    with pytest.raises(ValueError, match=r"observation spaces differ: CIC was pre-trained with Box"):
+    with pytest.raises(ValueError, match=r"observation spaces differ \(the pre-trained CIC model has Box"):
         make_finetune_model("sac", "MountainCarContinuous-v0", cic)
     other = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [64]})
     with pytest.raises(ValueError, match=r"net_arch differs: APT's is \[32, 32\], the SAC model's \[64\]"):

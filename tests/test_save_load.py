@@ -312,8 +312,13 @@ def test_set_parameters_from_a_zip_names_the_file(tmp_path):
 @pytest.mark.parametrize(
     ("env", "n_envs", "message"),
     [
-        ("MountainCarContinuous-v0", 1, "replay buffer of observation space Box.*but this model's observation space"),
-        (ENV, 2, "replay buffer of 2 envs, but this model steps 1"),
+        (
+            "MountainCarContinuous-v0",
+            1,
+            r"Cannot load the replay buffer in .*buffer\.pkl into this model: the observation spaces differ "
+            r"\(this model has Box\(.*\(3,\).*, the replay buffer has Box\(.*\(2,\)",
+        ),
+        (ENV, 2, r"buffer\.pkl holds a replay buffer of 2 envs, but this model steps 1"),
     ],
 )
 def test_replay_buffer_of_another_env_is_refused(tmp_path, env, n_envs, message):
@@ -321,7 +326,7 @@ def test_replay_buffer_of_another_env_is_refused(tmp_path, env, n_envs, message)
     other.save_replay_buffer(tmp_path / "buffer.pkl")
     model = SEMDICE("MlpPolicy", ENV, **MINIMAL)
     previous = model.replay_buffer
-    with pytest.raises(ValueError, match=rf"buffer\.pkl holds a {message}"):
+    with pytest.raises(ValueError, match=message):
         model.load_replay_buffer(tmp_path / "buffer.pkl")
     assert model.replay_buffer is previous
 

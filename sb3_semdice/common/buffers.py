@@ -288,7 +288,7 @@ class DICEReplayBuffer(_EpisodeStartTracker, PhysicsStateStore, ReplayBuffer):
     ``optimize_memory_usage`` and time-limit truncations; it pickles with
     ``save_replay_buffer``/``load_replay_buffer``. The arguments are those of
     :class:`stable_baselines3.common.buffers.ReplayBuffer`, plus ``store_initial_observations``
-    (see :class:`_EpisodeStartTracker`) and ``store_physics_states`` (see :class:`PhysicsStateStore`).
+    (keep each episode's first observation) and ``store_physics_states`` (see :class:`PhysicsStateStore`).
     """
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DICEReplayBufferSamples:  # type: ignore[override]
@@ -322,7 +322,7 @@ class DictDICEReplayBuffer(_EpisodeStartTracker, PhysicsStateStore, DictReplayBu
     SB3's ``DictReplayBuffer`` that also stores the first observation of each transition's episode.
 
     The arguments are those of :class:`stable_baselines3.common.buffers.DictReplayBuffer`,
-    plus ``store_initial_observations`` (see :class:`_EpisodeStartTracker`) and ``store_physics_states``
+    plus ``store_initial_observations`` (keep each episode's first observation) and ``store_physics_states``
     (see :class:`PhysicsStateStore`).
     """
 

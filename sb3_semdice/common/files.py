@@ -32,18 +32,38 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
     :return: The temporary path (a context manager's value).
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=suffix or ".partial")
-    os.close(descriptor)
-    temporary = Path(name)
+    prefix = f".{target.name}."
+    with _errors_name(target, prefix):
+        target.parent.mkdir(parents=True, exist_ok=True)
+        descriptor, name = tempfile.mkstemp(dir=target.parent, prefix=prefix, suffix=suffix or ".partial")
+        os.close(descriptor)
+        temporary = Path(name)
+        try:
+            yield temporary
+            # mkstemp makes the file private; the written file gets the permissions an ordinary open would give it.
+            os.chmod(temporary, 0o666 & ~_umask())
+            os.replace(temporary, target)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                temporary.unlink()
+
+
+@contextlib.contextmanager
+def _errors_name(target: Path, prefix: str) -> Iterator[None]:
+    """
+    Inside the block, an ``OSError`` about a temporary file beside ``target`` (its name starts with ``prefix``), or
+    about no file (a full disk), is raised as the same error about ``target``: the file the caller asked for, not a
+    name it never gave.
+    """
     try:
-        yield temporary
-        # mkstemp makes the file private; the written file gets the permissions an ordinary open would give it.
-        os.chmod(temporary, 0o666 & ~_umask())
-        os.replace(temporary, target)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            temporary.unlink()
+        yield
+    except OSError as error:
+        filename = error.filename
+        about_temporary = isinstance(filename, (str, bytes)) and Path(os.fsdecode(filename)).name.startswith(prefix)
+        if error.errno is None or not (filename is None or about_temporary):
+            raise
+        # OSError(errno, ...) is the errno's own subclass (PermissionError, ...), as the error was.
+        raise OSError(error.errno, error.strerror, os.fspath(target)) from error
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:

@@ -6,6 +6,8 @@ import operator
 from collections.abc import Callable
 
 from gymnasium import spaces
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.vec_env import VecTransposeImage
 
 from sb3_semdice.common.errors import SpaceMismatchError
 
@@ -62,3 +64,15 @@ def check_same_spaces(
     differences = space_differences(first, first_spaces, second, second_spaces, same)
     if differences:
         raise SpaceMismatchError(f"{refused}: {'; '.join(differences)}. {fix}")
+
+
+def same_or_transposed(model_space: spaces.Space, env_space: spaces.Space) -> bool:
+    """
+    :return: Whether the spaces are equal, or the env's are the channel-last images of the model's channel-first ones:
+        SB3 trains on channel-first images (VecTransposeImage), and its predict transposes a channel-last one.
+    """
+    if model_space == env_space:
+        return True
+    if not (isinstance(env_space, spaces.Box) and is_image_space(env_space)):
+        return False
+    return VecTransposeImage.transpose_space(env_space) == model_space

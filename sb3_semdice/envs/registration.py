@@ -6,6 +6,10 @@ from typing import Any
 
 import gymnasium as gym
 
+# Imported from the submodule, not as gym.register: gymnasium 0.29 calls register_urlb_envs through its plugin entry
+# point while `import gymnasium` is still running, before the package has its `register` attribute.
+from gymnasium.envs.registration import register, registry
+
 from sb3_semdice.envs.wrappers import RewardFreeWrapper, URLBWrapper
 
 DOMAINS: tuple[str, ...] = ("walker", "quadruped", "jaco")
@@ -112,19 +116,21 @@ def make_urlb_env(domain: str, task: str, seed: int | None = None, **kwargs: Any
     return env
 
 
+def _register_once(env_id: str, domain: str, **kwargs: Any) -> None:
+    # Both the plugin entry point and `import sb3_semdice.envs` run the registration: a second run leaves the ids as
+    # they are instead of making gymnasium warn about overriding each.
+    if env_id not in registry:
+        register(
+            env_id,
+            entry_point=make_env,  # type: ignore[arg-type]  # gymnasium types it as a keywords-only creator
+            max_episode_steps=EPISODE_STEPS[domain],
+            kwargs={"domain": domain, **kwargs},
+        )
+
+
 def register_urlb_envs() -> None:
-    """Register every ``urlb/<domain>-<task>-v0`` id and each domain's ``urlb/<domain>-pretrain-v0``."""
+    """Register every ``urlb/<domain>-<task>-v0`` id and each domain's ``urlb/<domain>-pretrain-v0``, once."""
     for domain in DOMAINS:
         for task in TASKS[domain]:
-            gym.register(
-                urlb_env_id(domain, task),
-                entry_point=make_env,  # type: ignore[arg-type]  # gymnasium types it as a keywords-only creator
-                max_episode_steps=EPISODE_STEPS[domain],
-                kwargs={"domain": domain, "task": task},
-            )
-        gym.register(
-            urlb_env_id(domain, PRETRAIN),
-            entry_point=make_env,  # type: ignore[arg-type]
-            max_episode_steps=EPISODE_STEPS[domain],
-            kwargs={"domain": domain, "task": PRETRAIN_TASKS[domain], "reward_free": True},
-        )
+            _register_once(urlb_env_id(domain, task), domain, task=task)
+        _register_once(urlb_env_id(domain, PRETRAIN), domain, task=PRETRAIN_TASKS[domain], reward_free=True)

@@ -13,6 +13,13 @@ from sb3_semdice.semdice.semdice import SEMDICE
 
 # Evaluation rollouts use a seed apart from the training seed, so that no evaluation replays a training episode.
 EVAL_SEED_OFFSET = 10_000
+# Keywords added after runs were cached, each with its default, which does what those runs did without it (SAC's
+# tau and n_steps, accepted only at values that change nothing; the pixel knobs, which state observations ignore).
+# They are left out of a configuration while they hold that default, so that the caches made before them stay valid.
+NEUTRAL_ADDITIONS: dict[str, dict[str, Any]] = {
+    "SEMDICE": {"tau": None, "n_steps": 1},
+    "SEMDICEPolicy": {"random_shift": 0, "knn_features": "auto"},
+}
 
 
 def class_defaults(cls: type[Any]) -> dict[str, Any]:
@@ -36,5 +43,10 @@ def semdice_defaults(kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
     kwargs = kwargs or {}
     defaults = {"SEMDICE": class_defaults(SEMDICE), "SEMDICEPolicy": class_defaults(SEMDICEPolicy)}
     for cls, given in (("SEMDICE", kwargs), ("SEMDICEPolicy", kwargs.get("policy_kwargs", {}))):
-        defaults[cls] = {name: value for name, value in defaults[cls].items() if name not in given}
+        neutral = NEUTRAL_ADDITIONS[cls]
+        defaults[cls] = {
+            name: value
+            for name, value in defaults[cls].items()
+            if name not in given and not (name in neutral and value == neutral[name])
+        }
     return defaults

@@ -14,11 +14,13 @@ import argparse
 import importlib
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import torch
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -38,7 +40,8 @@ from sb3_semdice.finetune.hyperparams import (
     read_hyperparams,
 )
 from sb3_semdice.finetune.pretrained import ALGOS, load_pretrained
-from sb3_semdice.finetune.warm_start import ANCHORS, WarmStart
+from sb3_semdice.finetune.prior_data import add_prior_data_arguments, prior_data_from_args
+from sb3_semdice.finetune.settings import ANCHORS, WarmStart
 
 # What the CLI prints of the model it built: every setting a fine-tuning run depends on, when the algorithm has it.
 _PRINTED_SETTINGS = (
@@ -220,7 +223,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--action-noise", type=float, help="std of the Gaussian exploration noise (default: the file's; TD3/DDPG: 0.1)"
     )
     parser.add_argument("--device", default="auto", help="torch device")
+    parser.add_argument(
+        "--num-threads",
+        type=int,
+        help="torch's CPU threads (default: torch's, one per core); 1 is fastest for these small networks on a small "
+        "or busy CPU",
+    )
     add_warm_start_arguments(parser)
+    add_prior_data_arguments(parser)
     return parser.parse_args(argv)
 
 
@@ -235,6 +245,7 @@ def check_args(args: argparse.Namespace) -> None:
         "-n/--n-timesteps": args.n_timesteps,
         "--eval-freq": args.eval_freq,
         "--eval-episodes": args.eval_episodes,
+        "--num-threads": args.num_threads,
     }
     for flag, value in counts.items():
         if value is not None and value < 1:
@@ -275,6 +286,7 @@ def check_env_id(env_id: str) -> None:
 def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     """:return: the model (settings printed), the evaluation env and the number of fine-tuning steps"""
     warm_start = warm_start_from_args(args)
+    prior_buffer, prior_data, copy_actor = prior_data_from_args(args)
     pretrained = load_pretrained(args.pretrained)
     hyperparams, source = read_hyperparams(args.algo, args.env, args.conf_file)
     hyperparams.update(args.hyperparams)
@@ -292,7 +304,8 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
     check_algorithm_settings(ALGOS[args.algo], kwargs, args.hyperparams, source)
     model = make_finetune_model(
         args.algo, env, pretrained, copy_critic=args.copy_critic, warm_start=warm_start,
-        expansion=args.expansion, seed=args.seed, device=args.device, **kwargs,
+        expansion=args.expansion, prior_buffer=prior_buffer, prior_data=prior_data, copy_actor=copy_actor,
+        seed=args.seed, device=args.device, **kwargs,
     )  # fmt: skip
     ignored = [key for key in ARCHITECTURE_KEYS if key in hyperparams]
     print(
@@ -308,6 +321,9 @@ def _build(args: argparse.Namespace) -> tuple[SAC | TD3, VecEnv, int]:
         print(f"  hand-off: {EXPANSION_HAND_OFF}")
     else:
         print(f"  warm start: {warm_start if warm_start is not None else 'off (plain hand-off)'}")
+    if prior_buffer is not None:
+        actor = "the pre-trained actor" if copy_actor else "a fresh actor"
+        print(f"  data: {prior_buffer} relabelled for {args.env}, {prior_data}, with {actor}")
     return model, eval_env, n_timesteps
 
 
@@ -320,6 +336,25 @@ def _setting(model: SAC | TD3, name: str) -> str:
 
 def _describe_kwargs(kwargs: dict[str, Any]) -> str:
     return ", ".join(f"{key}={describe_setting(value)}" for key, value in kwargs.items())
+
+
+def warn_if_no_update(n_timesteps: int, learning_starts: int) -> None:
+    """
+    Warn when the run ends before the model's first update (SB3 updates once ``learning_starts`` steps are past),
+    which leaves it as the hand-off made it.
+
+    :param n_timesteps: the run's fine-tuning env steps
+    :param learning_starts: the model's ``learning_starts``
+    """
+    if n_timesteps <= learning_starts:
+        warnings.warn(
+            f"-n/--n-timesteps {n_timesteps} ends before any update: updates start after "
+            f"learning_starts={learning_starts} steps, so the model stays as the hand-off made it. Raise "
+            f"-n/--n-timesteps above {learning_starts}, or lower learning_starts with {HYPERPARAMS_FLAG} "
+            "learning_starts:N.",
+            UserWarning,
+            stacklevel=2,
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -337,7 +372,10 @@ def _run(args: argparse.Namespace) -> None:
     check_args(args)
     # Nothing here renders; dm-control reads MUJOCO_GL when an environment is first made.
     os.environ.setdefault("MUJOCO_GL", "disable")
+    if args.num_threads is not None:
+        torch.set_num_threads(args.num_threads)
     model, eval_env, n_timesteps = _build(args)
+    warn_if_no_update(n_timesteps, model.learning_starts)
     env_name = args.env.replace("/", "_").replace(":", "_")
     log_folder = Path(args.log_folder or f"logs/finetune/{args.algo}_{env_name}_seed{args.seed}")
     model.set_logger(configure(str(log_folder), ["csv"]))

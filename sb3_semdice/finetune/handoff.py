@@ -13,6 +13,8 @@ the skill beside the observation: one skill is fixed and folded into its first l
 
 from __future__ import annotations
 
+import operator
+from collections.abc import Callable
 from typing import Any, cast
 
 import gymnasium as gym
@@ -27,9 +29,14 @@ from torch import nn
 
 import sb3_semdice.envs  # noqa: F401  (registers the urlb/... ids that make_finetune_model and the CLI take)
 from sb3_semdice.common.buffers import DictDICEReplayBuffer
+from sb3_semdice.common.relabel import RewardFn
+from sb3_semdice.common.spaces import same_or_transposed, space_differences
 from sb3_semdice.finetune.expansion import ExpansionSAC
 from sb3_semdice.finetune.pretrained import Pretrained, PretrainedActor, load_pretrained, resolve_algo
-from sb3_semdice.finetune.warm_start import WarmStart, warm_start_class
+from sb3_semdice.finetune.prior_data import PriorBuffer, check_data_hand_off, prior_replay_buffer
+from sb3_semdice.finetune.settings import PriorData, WarmStart
+from sb3_semdice.finetune.warm_start import warm_start_class
+from sb3_semdice.semdice.policies import has_images
 
 # Settings that the algorithm, not the policy, passes on: they are fixed by an algorithm argument.
 _ALGORITHM_ARGUMENTS = ("use_sde",)
@@ -54,8 +61,14 @@ def finetune_kwargs(algo: str | type[SAC] | type[TD3], pretrained: Pretrained) -
         "features_extractor_class": policy.features_extractor_class,
         "features_extractor_kwargs": policy.features_extractor_kwargs,
         "normalize_images": policy.normalize_images,
+        "share_features_extractor": policy.share_features_extractor,
     }
-    kwargs: dict[str, Any] = {"policy": "MlpPolicy", "policy_kwargs": policy_kwargs}
+    # SB3's CnnPolicy differs from its MlpPolicy by the default extractor only, which the kwargs name: it is chosen
+    # for images as a user would.
+    kwargs: dict[str, Any] = {
+        "policy": "CnnPolicy" if has_images(source.observation_space, policy.normalize_images) else "MlpPolicy",
+        "policy_kwargs": policy_kwargs,
+    }
     if isinstance(source.observation_space, spaces.Dict):
         # SB3's DictReplayBuffer indexes every entry as [batch, env, :], which fails on scalar entries
         # such as dm-control walker's height; SEMDICE's Dict buffer gathers entries of any shape.
@@ -74,6 +87,11 @@ def make_finetune_model(
     warm_start: WarmStart | bool | None = True,
     expansion: bool | dict[str, Any] | None = None,
     skill: float | np.ndarray | None = None,
+    prior_buffer: PriorBuffer | None = None,
+    prior_data: PriorData | None = None,
+    task: str | None = None,
+    reward_fn: RewardFn | None = None,
+    copy_actor: bool = True,
     **kwargs: Any,
 ) -> SAC | TD3:
     """
@@ -95,13 +113,23 @@ def make_finetune_model(
         ``normalize_q``); the pre-trained actor is then the frozen prior, not the learner's start
     :param skill: for a CIC model, the skill fixed in its actor: a float for every dimension or an array of shape
         [skill_dim]; ``None``: the authors' fine-tuning skill, 0.5 in every dimension
+    :param prior_buffer: the data hand-off: the pre-training's replay buffer, or the file its ``save_replay_buffer``
+        wrote, relabelled for the task (:func:`~sb3_semdice.finetune.prior_data.prior_replay_buffer`) and mixed into
+        every batch as ``prior_data`` says
+    :param prior_data: how the prior data is used (:class:`PriorData`; ``None``: its defaults)
+    :param task: the URLB task whose reward relabels the prior data (default: ``env``'s id)
+    :param reward_fn: relabel the prior data with ``reward_fn(observations, actions, next_observations)`` instead
+    :param copy_actor: start from the pre-trained actor; ``False`` keeps the model's own fresh actor (the data
+        hand-off without the actor's, with ``warm_start=False``)
     :param kwargs: further arguments of the algorithm (``learning_rate``, ``seed``, ``device``, ...);
         entries of ``policy_kwargs`` override the architecture read from SEMDICE, and the hand-off
         refuses those that make the networks differ
     :return: the initialised model: a :class:`WarmStartSAC` / :class:`WarmStartTD3` / :class:`WarmStartDDPG`
-        with a warm start, whose saved zip the base class loads; an :class:`ExpansionSAC` with ``expansion``
+        with a warm start or prior data, whose saved zip the base class loads; an :class:`ExpansionSAC` with
+        ``expansion``
     :raises TypeError: for a ``copy_critic`` that is no bool, or a ``warm_start`` that is no WarmStart, bool or None
-    :raises ValueError: for an unknown algorithm, or an ``env`` whose spaces differ from SEMDICE's
+    :raises ValueError: for an unknown algorithm, an ``env`` whose spaces differ from SEMDICE's, prior data settings
+        without ``prior_buffer``, prior data with ``expansion``, or a warm start without the pre-trained actor
     """
     algo_class = resolve_algo(algo)
     _check_copy_critic(copy_critic)
@@ -113,13 +141,21 @@ def make_finetune_model(
     matching = finetune_kwargs(algo_class, source)
     policy_kwargs = {**matching.pop("policy_kwargs"), **kwargs.pop("policy_kwargs", {})}
     kwargs = {**matching, **kwargs, "policy_kwargs": policy_kwargs}
+    check_data_hand_off(prior_buffer, prior_data, task, reward_fn, copy_actor, warm_start, expansion)
     if expansion is not None and expansion is not False:
         return _expansion_model(algo_class, env, source, expansion, warm_start, copy_critic, kwargs)
+    if prior_buffer is not None:
+        kwargs["prior_buffer"] = prior_replay_buffer(prior_buffer, env, task, reward_fn)
+        kwargs["prior_data"] = prior_data
     if not warm_start:
-        model = algo_class(env=env, **kwargs)
+        model = (
+            algo_class(env=env, **kwargs) if prior_buffer is None else warm_start_class(algo_class)(env=env, **kwargs)
+        )
     else:
         config = WarmStart() if warm_start is True else warm_start
         model = warm_start_class(algo_class)(env=env, pretrained=source, warm_start=config, **kwargs)
+    if not copy_actor:
+        return model
     return init_from_semdice(model, source, copy_critic=copy_critic)
 
 
@@ -158,7 +194,9 @@ def init_from_semdice(
     one skill fixed (``skill``), the same way.
 
     SAC gets SEMDICE's actor exactly (features extractor, latent network, mean and log-std heads);
-    TD3's actor and actor target get its mean path. The weights are copied into the model's own
+    TD3's actor and actor target get its mean path. The critic and its target get the pre-trained critic's features
+    extractor whatever ``copy_critic`` says, so that from pixels (a SEMDICE ``CnnPolicy`` to SAC's) the whole model
+    starts from the pre-trained features. The weights are copied into the model's own
     modules, so the model's optimizers keep optimising them; their Adam moments for the copied
     weights are reset, since they belonged to other weights.
 
@@ -189,6 +227,7 @@ def init_from_semdice(
     else:
         _copy_mean_path(model, source)
     _forget_optimizer_state(model.actor.optimizer, model.actor)
+    _copy_critic_features_extractor(model, source)
     if copy_critic:
         _copy_critic_hidden_layers(model, source)
         _forget_optimizer_state(model.critic.optimizer, model.critic)
@@ -205,11 +244,26 @@ def _copy_mean_path(model: TD3, source: PretrainedActor) -> None:
     model.actor_target.load_state_dict(model.actor.state_dict())
 
 
+def _copy_critic_features_extractor(model: SAC | TD3, source: PretrainedActor) -> None:
+    """
+    Start the critic (and its target) from the pre-trained critic's features extractor, as URLB's agents always
+    start from the pre-trained encoder: a critic that learned its features anew from pixels would hold the
+    fine-tuning back. A parameter-free extractor (state observations) has nothing to copy.
+    """
+    # CIC's critic sees the skill, and has no extractor to give; one shared with the actor holds the actor's copy.
+    if (
+        source.critic_features_extractor is not None
+        and model.critic.features_extractor is not model.actor.features_extractor
+    ):
+        critic_extractor = cast(nn.Module, model.critic.features_extractor)
+        critic_extractor.load_state_dict(source.critic_features_extractor.state_dict())
+        _forget_optimizer_state(model.critic.optimizer, critic_extractor)
+    cast(nn.Module, model.critic_target.features_extractor).load_state_dict(
+        cast(nn.Module, model.critic.features_extractor).state_dict()
+    )
+
+
 def _copy_critic_hidden_layers(model: SAC | TD3, source: PretrainedActor) -> None:
-    # A features extractor shared with the actor already holds the actor's copy.
-    if model.critic.features_extractor is not model.actor.features_extractor:
-        source_extractor = cast(nn.Module, source.critic_features_extractor)
-        model.critic.features_extractor.load_state_dict(source_extractor.state_dict())  # type: ignore[union-attr]
     # The pre-trained Q head i (cyclically), in the layout of SB3's q_networks[i], with the model's own output layer.
     # SB3 types q_networks as plain modules; each is an nn.Sequential.
     for index, target_q in enumerate(cast(list[nn.Sequential], model.critic.q_networks)):
@@ -251,7 +305,10 @@ def _check_env_spaces(env: GymEnv | str, source: PretrainedActor, name: str) -> 
         probe.close()
     else:
         observation_space, action_space = env.observation_space, env.action_space
-    problems = _space_problems(source, observation_space, action_space, f"the {name} model's environment")
+    # SB3 makes a channel-last image env channel-first (VecTransposeImage), as the pre-training did.
+    problems = _space_problems(
+        source, observation_space, action_space, f"the {name} model's environment", same=same_or_transposed
+    )
     if problems:
         raise ValueError(
             f"Cannot fine-tune this {source.method} model on this environment:\n- " + "\n- ".join(problems)
@@ -259,18 +316,25 @@ def _check_env_spaces(env: GymEnv | str, source: PretrainedActor, name: str) -> 
 
 
 def _space_problems(
-    source: PretrainedActor, observation_space: spaces.Space, action_space: spaces.Space, owner: str
+    source: PretrainedActor,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    owner: str,
+    same: Callable[[spaces.Space, spaces.Space], bool] = operator.eq,
 ) -> list[str]:
-    """:return: a message for each of the spaces that differs from the pre-trained model's, naming both"""
-    return [
-        f"the {kind} spaces differ: {source.method} was pre-trained with {expected}, {owner} has {got}. "
-        "Fine-tune on a task of the pre-training domain (e.g. urlb/walker-walk-v0 after urlb/walker-pretrain-v0)."
-        for kind, expected, got in (
-            ("observation", source.observation_space, observation_space),
-            ("action", source.action_space, action_space),
-        )
-        if expected != got
-    ]
+    """
+    :param same: whether a space of the pre-trained model and the same kind of space of ``owner`` match
+    :return: a message for each of the spaces that differs from the pre-trained model's, naming both
+    """
+    differences = space_differences(
+        f"the pre-trained {source.method} model",
+        (source.observation_space, source.action_space),
+        owner,
+        (observation_space, action_space),
+        same=same,
+    )
+    fix = "Fine-tune on a task of the pre-training domain (e.g. urlb/walker-walk-v0 after urlb/walker-pretrain-v0)."
+    return [f"{difference}. {fix}" for difference in differences]
 
 
 def _check_compatible(model: SAC | TD3, source: PretrainedActor, copy_critic: bool) -> None:

@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from gymnasium import Env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -24,7 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_semdice.common.prior_buffer import PriorDataReplayBuffer
 from sb3_semdice.common.relabel import RewardFn, relabel
-from sb3_semdice.finetune.settings import PriorData
+from sb3_semdice.finetune.settings import PriorData, WarmStart
 
 #: A pre-training's replay buffer, or the path of the file ``save_replay_buffer`` wrote.
 PriorBuffer = ReplayBuffer | str | os.PathLike[str]
@@ -102,6 +103,39 @@ def prior_replay_buffer(
     relabelled = relabel(buffer, task=task, reward_fn=reward_fn, progress_bar=progress_bar)
     assert isinstance(relabelled, ReplayBuffer)
     return relabelled
+
+
+def check_data_hand_off(
+    prior_buffer: PriorBuffer | None,
+    prior_data: PriorData | None,
+    task: str | None,
+    reward_fn: RewardFn | None,
+    copy_actor: bool,
+    warm_start: WarmStart | bool | None,
+    expansion: bool | dict[str, Any] | None,
+) -> None:
+    """
+    Refuse :func:`~sb3_semdice.finetune.make_finetune_model`'s data hand-off settings that say nothing without its
+    data, or that cannot go together.
+
+    :raises TypeError: for a ``copy_actor`` that is no bool
+    :raises ValueError: naming the settings and the fix
+    """
+    if not isinstance(copy_actor, (bool, np.bool_)):
+        raise TypeError(f"copy_actor must be True or False, not {copy_actor!r}.")
+    if prior_buffer is None:
+        given = [
+            name for name, value in (("prior_data", prior_data), ("task", task), ("reward_fn", reward_fn)) if value
+        ]
+        if given:
+            raise ValueError(f"{' and '.join(given)} say how to use prior data: pass prior_buffer=... with them.")
+    elif expansion is not None and expansion is not False:
+        raise ValueError("Policy expansion does not take prior data yet: drop prior_buffer or expansion.")
+    if not copy_actor and (warm_start or (expansion is not None and expansion is not False)):
+        raise ValueError(
+            "copy_actor=False keeps the model's fresh actor, which a warm start or policy expansion would have to "
+            "hold to the pre-trained one: pass warm_start=False with it."
+        )
 
 
 class PriorDataMixin:

@@ -98,15 +98,53 @@ def check_estimators(initial_state: Any, knn_k: Any, knn_standardize: Any, knn_d
         raise ValueError(f"knn_dim must be {' or '.join(map(repr, KNN_DIM_MODES))} or a positive int, got {knn_dim!r}.")
 
 
-def check_batches(batch_size: Any, buffer_size: Any, learning_starts: Any, knn_k: int) -> None:
-    """Refuse batches too small for the k-NN density, whose particle set each batch is."""
+def check_batches(batch_size: Any, buffer_size: Any, learning_starts: Any, knn_k: int, knn_dim: int | str) -> None:
+    """
+    Refuse sizes that are not ints in their range, and batches too small to estimate an intrinsic dimension from; warn,
+    as SB3 does for settings it still trains with, where a batch, the k-NN density's particle set, holds ``knn_k``
+    states or fewer: each state's density then uses the batch's ``batch_size - 1`` other states.
+    """
     _check_int(batch_size, "batch_size", minimum=1)
     _check_int(buffer_size, "buffer_size", minimum=1)
     _check_int(learning_starts, "learning_starts", minimum=0)
-    if batch_size <= knn_k:
+    if batch_size > knn_k:
+        return
+    neighbours = batch_size - 1
+    if knn_dim == "intrinsic" and neighbours < 2:
         raise ValueError(
-            f"batch_size={batch_size} must exceed knn_k={knn_k}: the k-NN density of each batch state needs "
-            "knn_k other states in the batch. Raise batch_size or lower knn_k."
+            f'knn_dim="intrinsic" estimates the dimension from >= 2 neighbours in each batch, which '
+            f"batch_size={batch_size} does not hold: set batch_size >= 3."
+        )
+    density = (
+        f"knn_k is capped at batch_size - 1 = {neighbours}, the other states of the batch"
+        if neighbours
+        else "a batch of one state has no neighbour, so its k-NN density is flat and the updates favour no state"
+    )
+    warnings.warn(
+        f"batch_size={batch_size} is not above knn_k={knn_k}: {density}. Raise batch_size above knn_k (or lower "
+        "knn_k) for the density knn_k asks for.",
+        UserWarning,
+        stacklevel=5,  # the caller of SEMDICE(...)
+    )
+
+
+def check_one_step(tau: Any, n_steps: Any) -> None:
+    """
+    Refuse SAC's arguments for what SEMDICE does not have: a target network (``tau``) and n-step returns
+    (``n_steps`` above 1). ``n_steps=1`` is SAC's default, and ``tau=1.0`` a target copied at every update, which is
+    what SEMDICE's targets amount to.
+    """
+    if not (is_real(tau) and tau == 1.0):
+        raise ValueError(
+            f"tau={tau!r} is refused: SEMDICE has no target network to average. Its Q networks regress to "
+            "mu(s) + gamma nu(s'), which the dual's own convex loss trains, so no network bootstraps on a lagged copy "
+            "of itself. Leave tau out."
+        )
+    if not (is_int(n_steps) and n_steps == 1):
+        raise ValueError(
+            f"n_steps={n_steps!r} is refused: SEMDICE learns from one-step transitions, as its Bellman-flow residual "
+            "e = mu(s) + gamma nu(s') - nu(s) needs the next state, and n-step returns would need mu at every state "
+            "in between. Use n_steps=1 (SAC's default) or leave it out."
         )
 
 
@@ -204,7 +242,8 @@ def check_model_arguments(model: SEMDICE) -> None:
     _check_positive(
         model.knn_shift, "knn_shift", fix="the floor that keeps log r finite for repeated states, e.g. 1e-6"
     )
-    check_batches(model.batch_size, model.buffer_size, model.learning_starts, model.knn_k)
+    check_batches(model.batch_size, model.buffer_size, model.learning_starts, model.knn_k, model.knn_dim)
+    check_one_step(model.tau, model.n_steps)
     check_penalties(model.nu_grad_penalty, model.mu_grad_penalty, model.grad_penalty_threshold)
     check_replay_buffer(model.replay_buffer_class, model.replay_buffer_kwargs, model.initial_state)
     check_schedule(model.learning_rate, model.train_freq, model.gradient_steps)
@@ -442,6 +481,13 @@ def _check_optimizer_kwargs(optimizer_kwargs: Any) -> None:
             "policy_kwargs['optimizer_kwargs'] must not hold 'lr': every optimizer's rate is SEMDICE's "
             f"learning_rate; pass SEMDICE(..., learning_rate={optimizer_kwargs['lr']!r}) instead."
         )
+    betas = optimizer_kwargs.get("betas")
+    if betas is not None and not (isinstance(betas, (tuple, list)) and len(betas) == 2):
+        # torch would index it: "'float' object is not subscriptable".
+        raise TypeError(
+            f"policy_kwargs['optimizer_kwargs']['betas'] must be a pair of floats in [0, 1), e.g. (0.9, 0.999), "
+            f"got {betas!r}."
+        )
     faults.check_optimizer_hyperparameters(optimizer_kwargs, "policy_kwargs['optimizer_kwargs']")
 
 
@@ -451,15 +497,37 @@ def _check_observation_space(observation_space: spaces.Space, features_extractor
     flattens = issubclass(features_extractor_class, (FlattenExtractor, FlattenDictExtractor))
     if flattens and any(is_image_space(subspace, check_channels=False) for subspace in subspaces):
         raise UnsupportedSpaceError(
-            f"SEMDICE's policies are state-based, but the observation space {observation_space} holds images: "
-            "the k-NN state density and the MLPs would run on raw pixels. Use state observations "
-            "(e.g. sb3_semdice.envs or Shimmy's dm_control ids), or pass "
-            "policy_kwargs=dict(features_extractor_class=...) with an image encoder of your own."
+            f"{features_extractor_class.__name__} flattens the observations, but the observation space "
+            f'{observation_space} holds images: the networks would read raw pixels. Use SEMDICE("CnnPolicy", env) '
+            'for images, SEMDICE("MultiInputPolicy", env) without a flattening features_extractor_class for a Dict '
+            "with images, or state observations (e.g. sb3_semdice.envs or Shimmy's dm_control ids)."
         )
     if isinstance(observation_space, spaces.Dict) and issubclass(features_extractor_class, FlattenExtractor):
         raise UnsupportedSpaceError(
             f"The observation space is a Dict ({list(observation_space.spaces)}): use "
             'SEMDICE("MultiInputPolicy", env), or flatten it with gymnasium.wrappers.FlattenObservation.'
+        )
+
+
+def warn_if_buffer_short(model: SEMDICE) -> None:
+    """
+    Warn when ``learn(..., reset_num_timesteps=False)`` would update at once from a replay buffer that holds fewer
+    transitions than ``learning_starts`` collects first, as a model loaded without its buffer does: its step count is
+    past ``learning_starts``, and its fresh buffer near-empty.
+    """
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is None or model.num_timesteps <= model.learning_starts:
+        return
+    stored = buffer.size() * buffer.n_envs
+    # A buffer smaller than learning_starts cannot hold more than it holds when full.
+    if stored < min(model.learning_starts, buffer.buffer_size * buffer.n_envs):
+        warnings.warn(
+            f"learn(reset_num_timesteps=False) goes on from env step {model.num_timesteps}, past "
+            f"learning_starts={model.learning_starts}, so the updates start at once, but the replay buffer holds "
+            f"{stored} transitions: the first batches repeat a few states, on which the in-batch k-NN density "
+            "degenerates. Load the buffer saved with the model first: model.load_replay_buffer(path).",
+            UserWarning,
+            stacklevel=3,  # the caller of learn()
         )
 
 

@@ -4,6 +4,10 @@ SEMDICE's networks: a SAC-shaped actor, an ensemble of Q networks, and the state
 The actor is SB3's own ``Actor``, so that a trained SEMDICE actor is an exact weight copy away
 from an SB3 ``SAC`` actor. The Q networks are one :class:`EnsembleCritic` whose head i holds
 exactly the weights of SB3's ``ContinuousCritic.q_networks[i]`` (``q_network_state_dict``).
+
+From pixels (``CnnPolicy``, or ``MultiInputPolicy`` with image entries) each network reads its observations through
+a features extractor of its own by default, as in SB3's SAC, and the k-NN density is estimated in the features of a
+fixed, randomly initialised copy of that extractor (RE3's choice; see :class:`SEMDICEPolicy`).
 """
 
 from __future__ import annotations
@@ -16,12 +20,13 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
-from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.preprocessing import get_action_dim, is_image_space, preprocess_obs
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
+from sb3_semdice.common import augmentation
 from sb3_semdice.common.density import (
     RunningMean,
     RunningRMS,
@@ -31,7 +36,8 @@ from sb3_semdice.common.density import (
     knn_log_density,
     kozachenko_leonenko_log_density,
 )
-from sb3_semdice.common.torch_layers import FlattenDictExtractor
+from sb3_semdice.common.torch_layers import CombinedDictExtractor, FlattenDictExtractor
+from sb3_semdice.common.validation import is_int
 from sb3_semdice.semdice.arguments import check_policy_arguments
 from sb3_semdice.semdice.dual import LogDensity
 from sb3_semdice.semdice.serialization import ensemble_optimizer_state, stack_q_network_state
@@ -234,6 +240,46 @@ def _fused_adam_on_cpu() -> bool:
     return True
 
 
+# What the k-NN density reads (SEMDICEPolicy's knn_features).
+KNN_FEATURES = ("auto", "observation", "random")
+
+
+def has_images(observation_space: spaces.Space, normalize_images: bool) -> bool:
+    """
+    :param observation_space: A Box or Dict observation space.
+    :param normalize_images: The policy's ``normalize_images``: without it, SB3's extractors take any 3-D Box for an
+        image, whatever its dtype and bounds.
+    :return: Whether the observation, or an entry of it, is an image as SB3's extractors see one.
+    """
+    return bool(image_keys(observation_space, normalize_images))
+
+
+def image_keys(observation_space: spaces.Space, normalize_images: bool) -> list[str | None]:
+    """:return: The Dict keys of the image entries (see :func:`has_images`), or ``[None]`` for an image Box."""
+    entries = observation_space.spaces if isinstance(observation_space, spaces.Dict) else {None: observation_space}
+    return [
+        key
+        for key, subspace in entries.items()
+        if is_image_space(subspace, check_channels=False, normalized_image=not normalize_images)
+    ]
+
+
+def _check_pixel_arguments(knn_features: Any, shift: Any, images: bool, observation_space: spaces.Space) -> None:
+    """Refuse a k-NN space or a random shift that SEMDICE does not know, or that the observations cannot take."""
+    if not (isinstance(knn_features, str) and knn_features in KNN_FEATURES):
+        raise ValueError(f"policy_kwargs['knn_features'] must be one of {KNN_FEATURES}, got {knn_features!r}.")
+    if not is_int(shift):
+        raise TypeError(f"policy_kwargs['random_shift'] must be an int (the largest shift in pixels), got {shift!r}.")
+    if shift < 0:
+        raise ValueError(f"policy_kwargs['random_shift'] must be >= 0 (0 disables it; DrQ shifts by 4), got {shift}.")
+    if shift > 0 and not images:
+        raise ValueError(
+            f"policy_kwargs['random_shift'] shifts image observations, and {observation_space} holds none: drop it."
+        )
+    if shift > 0:
+        augmentation.require_kornia("policy_kwargs['random_shift']")
+
+
 # The fixed actor std of the default "auto" (scripts/tune_semdice.py, docs/benchmarks/defaults.rst).
 DEFAULT_ACTOR_STD = 1.0
 # The hidden layers of SB3's SACPolicy without a net_arch (SEMDICE's actor and Q heads), and of nu and mu by default.
@@ -262,6 +308,22 @@ class SEMDICEPolicy(SACPolicy):
         there). ``"auto"`` (default): 1.0, the value ``scripts/tune_semdice.py`` chose (the authors' 0.2 scored
         lowest on every domain, a learned std lower on quadruped and jaco), or ``None`` with ``use_sde``, whose
         noise matrix replaces the log-std layer.
+    :param share_features_extractor: ``False`` (default, as SB3's SAC): the actor, the Q networks, nu and mu each have
+        a features extractor of their own, trained by their own loss. ``True``: the Q networks read the actor's
+        extractor, which only the actor's loss trains, as in SB3's SAC, so that a hand-off to
+        ``SAC(share_features_extractor=True)`` goes on training it as it was trained; nu and mu keep their own,
+        trained by the dual. DrQ and RAD do the opposite, training a shared encoder with the critic and detaching
+        the actor; in SEMDICE nu and mu play the critic's part (Q regresses to mu(s) + gamma nu(s')), and they
+        train their own extractors either way.
+    :param knn_features: The space of the k-NN state density. ``"observation"``: the flat observation (for images,
+        raw pixels). ``"random"``: the features of a fresh copy of the features extractor, frozen at its random
+        initialisation and saved with the model, as RE3 (Seo et al., 2021) does: distances between raw pixels say
+        little about how far apart states are, a random convolutional encoder preserves much of their structure,
+        and a fixed one keeps the density's units still while the policy learns, at the cost of one more forward
+        pass per batch. ``"auto"`` (default): ``"random"`` when the observations hold images, else ``"observation"``.
+    :param random_shift: DrQ's random-shift augmentation of the image observations of each batch (a replicate pad of
+        this many pixels and a random crop back, per sample; needs kornia), as the actor, the Q networks, nu and mu
+        read them; the k-NN density reads the stored images. 0 (default) disables it; DrQ uses 4 at 84x84.
     """
 
     critic: EnsembleCritic  # type: ignore[assignment]  # SACPolicy declares SB3's ContinuousCritic
@@ -287,7 +349,14 @@ class SEMDICEPolicy(SACPolicy):
         share_features_extractor: bool = False,
         state_net_arch: list[int] | None = None,
         actor_std: float | str | None = "auto",
+        knn_features: str = "auto",
+        random_shift: int = 0,
     ):
+        images = has_images(observation_space, normalize_images)
+        _check_pixel_arguments(knn_features, random_shift, images, observation_space)
+        self.knn_features = ("random" if images else "observation") if knn_features == "auto" else knn_features
+        self.random_shift = random_shift
+        self.image_keys = image_keys(observation_space, normalize_images)
         if actor_std == "auto":
             actor_std = None if use_sde else DEFAULT_ACTOR_STD
         check_policy_arguments(
@@ -328,16 +397,12 @@ class SEMDICEPolicy(SACPolicy):
             lr=lr_schedule(1),  # type: ignore[call-arg]
             **self._optimizer_arguments(),
         )
-        # The k-NN density is computed on the flat observation, independent of any learned features.
-        self.observation_flattener = (
-            FlattenDictExtractor(observation_space)
-            if isinstance(observation_space, spaces.Dict)
-            else FlattenExtractor(observation_space)
-        )
+        # The k-NN density is computed in a fixed space, independent of any learned features.
+        self.density_encoder = self.make_density_encoder()
         # Parameter-free flattening extractors all compute the flat observation: SEMDICE then
         # computes it once per batch for the critic, nu and mu (the actor, SB3's, extracts its own).
         self.shares_flat_features = all(
-            type(extractor) is type(self.observation_flattener) and not list(extractor.parameters())
+            type(extractor) is type(self.density_encoder) and not list(extractor.parameters())
             for extractor in (
                 self.critic.features_extractor,
                 self.nu_net.features_extractor,
@@ -345,7 +410,7 @@ class SEMDICEPolicy(SACPolicy):
             )
         )
         self.distance_rms = RunningRMS()
-        self.observation_std = RunningStd(self.observation_flattener.features_dim)
+        self.observation_std = RunningStd(self.density_encoder.features_dim)
         self.inverse_intrinsic_dim = RunningMean()
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -406,9 +471,31 @@ class SEMDICEPolicy(SACPolicy):
             self.normalize_images,
         ).to(self.device)
 
+    def make_density_encoder(self) -> BaseFeaturesExtractor:
+        """
+        The map from observations to the space of the k-NN density (see ``knn_features``): a flattening, or a fresh
+        features extractor that no optimizer holds and no gradient reaches.
+        """
+        if self.knn_features == "observation":
+            if isinstance(self.observation_space, spaces.Dict):
+                return FlattenDictExtractor(self.observation_space)
+            return FlattenExtractor(self.observation_space)
+        return self.make_features_extractor().requires_grad_(False).to(self.device)
+
     def flat_observations(self, obs: PyTorchObs) -> th.Tensor:
-        """The observation as one float vector per sample, the space the k-NN density lives in."""
-        return self.observation_flattener(preprocess_obs(obs, self.observation_space, self.normalize_images))
+        """The observation as one float vector per sample in the space the k-NN density lives in."""
+        return self.density_encoder(preprocess_obs(obs, self.observation_space, self.normalize_images))
+
+    def augment(self, obs: PyTorchObs) -> PyTorchObs:
+        """The observations with their images randomly shifted (``random_shift``); as they are when it is 0."""
+        if self.random_shift == 0:
+            return obs
+        if isinstance(obs, dict):
+            return {
+                key: augmentation.random_shift(value, self.random_shift) if key in self.image_keys else value
+                for key, value in obs.items()
+            }
+        return augmentation.random_shift(obs, self.random_shift)
 
     @th.no_grad()
     def knn_log_density(
@@ -473,6 +560,8 @@ class SEMDICEPolicy(SACPolicy):
             normalize_images=self.normalize_images,
             state_net_arch=self.state_net_arch,
             actor_std=self.actor_std,
+            knn_features=self.knn_features,
+            random_shift=self.random_shift,
         )
         return data
 
@@ -493,17 +582,46 @@ class SEMDICEPolicy(SACPolicy):
                 module.train(mode)
 
 
+class CnnPolicy(SEMDICEPolicy):
+    """
+    :class:`SEMDICEPolicy` for image observations, SB3's way: each network reads them through a ``NatureCNN``
+    (uint8 images divided by 255 unless ``normalize_images=False``; channel-last images are transposed by the
+    ``VecTransposeImage`` that SB3 wraps the env in), and the k-NN density through a frozen random one
+    (``knn_features``).
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        **kwargs: Any,
+    ):
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )
+
+
 class MultiInputPolicy(SEMDICEPolicy):
-    """:class:`SEMDICEPolicy` for Dict observations; every entry, scalar ones included, is flattened."""
+    """
+    :class:`SEMDICEPolicy` for Dict observations. By default every entry, scalar ones included, is flattened
+    (:class:`~sb3_semdice.common.torch_layers.FlattenDictExtractor`), and where some entries are images, each of
+    those goes through a ``NatureCNN`` instead (:class:`~sb3_semdice.common.torch_layers.CombinedDictExtractor`,
+    SB3's ``CombinedExtractor`` with scalar entries; its ``cnn_output_dim`` sets the CNNs' features).
+    """
 
     def __init__(
         self,
         observation_space: spaces.Dict,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        features_extractor_class: type[BaseFeaturesExtractor] = FlattenDictExtractor,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
         **kwargs: Any,
     ):
+        if features_extractor_class is None:
+            images = has_images(observation_space, kwargs.get("normalize_images", True))
+            features_extractor_class = CombinedDictExtractor if images else FlattenDictExtractor
         super().__init__(
             observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
         )

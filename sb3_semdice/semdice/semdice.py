@@ -18,7 +18,14 @@ from sb3_semdice.common.buffers import DICEReplayBuffer, DictDICEReplayBuffer, _
 from sb3_semdice.common.divergences import F_DIVERGENCES
 from sb3_semdice.semdice import arguments, faults, serialization
 from sb3_semdice.semdice.dual import LogDensity, dual_diagnostics, dual_terms, gradient_penalty
-from sb3_semdice.semdice.policies import EnsembleCritic, MlpPolicy, MultiInputPolicy, SEMDICEPolicy, StateFunction
+from sb3_semdice.semdice.policies import (
+    CnnPolicy,
+    EnsembleCritic,
+    MlpPolicy,
+    MultiInputPolicy,
+    SEMDICEPolicy,
+    StateFunction,
+)
 
 SelfSEMDICE = TypeVar("SelfSEMDICE", bound="SEMDICE")
 
@@ -33,14 +40,17 @@ class SEMDICE(serialization.SEMDICEFiles):
     convex dual in the state functions nu and mu, regresses its Q network(s) to mu(s) + gamma nu(s'), and moves the
     actor towards actions of high correction ratio w(s, a).
 
-    :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"``, ...).
+    :param policy: The policy model to use: ``"MlpPolicy"``, ``"CnnPolicy"`` (images), ``"MultiInputPolicy"`` (Dict
+        observations, with or without images) or a :class:`SEMDICEPolicy` class.
     :param env: The environment to learn from (if registered in Gym, can be str).
     :param learning_rate: Learning rate for Adam, for every network; a constant or a schedule of the progress
         remaining (from 1 to 0).
     :param buffer_size: Size of the replay buffer.
     :param learning_starts: How many steps of uniformly random actions to collect before learning.
     :param batch_size: Minibatch size of each gradient update; it is also the particle set of the k-NN state
-        density, so it must exceed ``knn_k``.
+        density, so it should exceed ``knn_k`` (a smaller batch warns, and caps ``knn_k`` at ``batch_size - 1``).
+    :param tau: Refused unless left out (or 1.0): SEMDICE has no target network to average, as its Q networks
+        regress to the dual's state functions, which have their own convex loss.
     :param gamma: The discount factor.
     :param train_freq: Update the model every ``train_freq`` steps, or a tuple like ``(2, "episode")``.
     :param gradient_steps: Gradient steps after each rollout; ``-1`` means as many as env steps.
@@ -48,6 +58,8 @@ class SEMDICE(serialization.SEMDICEFiles):
     :param replay_buffer_class: Replay buffer class; ``None`` picks :class:`DICEReplayBuffer` (or its Dict variant).
     :param replay_buffer_kwargs: Keyword arguments for the replay buffer.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer variant.
+    :param n_steps: Only 1, SAC's default: the dual's Bellman-flow residual needs the next state, not an n-step
+        return.
     :param alpha: Weight of the f-divergence to the data, alpha > 0, or ``"auto"`` (``"auto_<init>"``) to tune it so
         that the f-divergence of w stays at ``target_divergence``.
     :param target_divergence: Target of E_D[f(w)] when ``alpha="auto"``.
@@ -93,6 +105,7 @@ class SEMDICE(serialization.SEMDICEFiles):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: SEMDICEPolicy
@@ -109,6 +122,7 @@ class SEMDICE(serialization.SEMDICEFiles):
         buffer_size: int = 1_000_000,
         learning_starts: int = 1000,
         batch_size: int = 256,
+        tau: float | None = None,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
@@ -116,6 +130,7 @@ class SEMDICE(serialization.SEMDICEFiles):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
+        n_steps: int = 1,
         alpha: float | str = 0.5,
         target_divergence: float = 0.1,
         min_alpha: float = 0.01,
@@ -151,7 +166,7 @@ class SEMDICE(serialization.SEMDICEFiles):
                 buffer_size,
                 learning_starts,
                 batch_size,
-                tau=1.0,
+                tau=1.0 if tau is None else tau,  # checked in _setup_model: only 1.0, no averaging, is accepted
                 gamma=gamma,
                 train_freq=train_freq,
                 gradient_steps=gradient_steps,
@@ -174,6 +189,8 @@ class SEMDICE(serialization.SEMDICEFiles):
         except AssertionError as error:
             arguments.check_action_space(getattr(self, "action_space", None), error)
             raise
+        # Set here, not passed on: SB3 < 2.6 takes no n_steps. Checked in _setup_model, as tau.
+        self.n_steps = n_steps
         self.alpha = alpha
         self.target_divergence = target_divergence
         self.min_alpha = min_alpha
@@ -209,7 +226,7 @@ class SEMDICE(serialization.SEMDICEFiles):
         super()._setup_model()
         self._create_aliases()
         self.divergence = F_DIVERGENCES[self.f_divergence]
-        observation_size = self.policy.observation_flattener.features_dim
+        observation_size = self.policy.density_encoder.features_dim
         fixed_density_dim = observation_size if self.knn_dim in arguments.KNN_DIM_MODES else self.knn_dim
         self.fixed_density_dim = th.tensor(float(fixed_density_dim), device=self.device)
         auto_entropy = -float(np.prod(self.action_space.shape))  # type: ignore[arg-type]
@@ -306,8 +323,10 @@ class SEMDICE(serialization.SEMDICEFiles):
         non-finite loss never reaches a weight.
         """
         alpha, ent_coef = self._temperatures()
+        # The k-NN density reads the stored states; the networks read them randomly shifted, if policy_kwargs say so.
+        flat_obs = self.policy.flat_observations(replay_data.observations)
+        replay_data = self._augmented(replay_data)
         obs = replay_data.observations
-        flat_obs = self.policy.flat_observations(obs)
         density = self._log_density(flat_obs)
         dual = self._dual_loss(replay_data, density, alpha, flat_obs)
         critic_features = self.policy.critic_features(obs, flat_obs)
@@ -325,12 +344,21 @@ class SEMDICE(serialization.SEMDICEFiles):
             **{name: value for name, value in dual.items() if value.dim() == 0},
             "q_loss": q_loss,
             "actor_loss": actor["actor_loss"],
-            "log_density_std": density.log_density.std(),
+            # A batch of one state has a flat density: its spread is 0, not the sample std's NaN.
+            "log_density_std": density.log_density.std(correction=min(1, flat_obs.shape[0] - 1)),
             "density_dim": density.dim,
             "ent_coef": ent_coef,
             "alpha": alpha,
         }
         return {name: value.detach() for name, value in records.items()}
+
+    def _augmented(self, replay_data: Any) -> Any:
+        """The batch with each of its observations augmented (``policy.augment``), independently, as DrQ does."""
+        if self.policy.random_shift == 0:
+            return replay_data
+        fields = ("observations", "next_observations", "initial_observations")
+        present = [name for name in fields if getattr(replay_data, name, None) is not None]
+        return replay_data._replace(**{name: self.policy.augment(getattr(replay_data, name)) for name in present})
 
     def _temperatures(self) -> tuple[th.Tensor, th.Tensor]:
         """alpha and the actor's entropy coefficient for this step, as constants of its losses."""
@@ -339,9 +367,17 @@ class SEMDICE(serialization.SEMDICEFiles):
         return alpha, ent_coef
 
     def _log_density(self, flat_obs: th.Tensor) -> LogDensity:
-        """Step 0: the data's k-NN log-density at the batch's flat observations (see ``policy.knn_log_density``)."""
+        """
+        Step 0: the data's k-NN log-density at the batch's flat observations (see ``policy.knn_log_density``), with
+        ``knn_k`` capped at the batch's other states (a small batch warned when the model was built). A batch of one
+        state has none: its density is flat, and its entropy in fixed units undefined (NaN).
+        """
+        neighbours = min(self.knn_k, flat_obs.shape[0] - 1)
+        if neighbours == 0:
+            flat = flat_obs.new_zeros(flat_obs.shape[0])
+            return LogDensity(flat, self.fixed_density_dim, th.full_like(flat, math.nan))
         dim = None if self.knn_dim == "intrinsic" else self.fixed_density_dim
-        return self.policy.knn_log_density(flat_obs, self.knn_k, dim, self.knn_shift, self.knn_standardize)
+        return self.policy.knn_log_density(flat_obs, neighbours, dim, self.knn_shift, self.knn_standardize)
 
     def _dual_loss(
         self, replay_data: Any, density: LogDensity, alpha: th.Tensor, flat_obs: th.Tensor
@@ -443,6 +479,8 @@ class SEMDICE(serialization.SEMDICEFiles):
         progress_bar: bool = False,
     ) -> SelfSEMDICE:
         arguments.warn_if_no_update(total_timesteps, reset_num_timesteps, self.num_timesteps, self.learning_starts)
+        if not reset_num_timesteps:
+            arguments.warn_if_buffer_short(self)
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _excluded_save_params(self) -> list[str]:

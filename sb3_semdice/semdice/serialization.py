@@ -24,7 +24,9 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import json_to_data, load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, TensorDict
 
+from sb3_semdice.common.errors import InvalidParametersError
 from sb3_semdice.common.files import AtomicSave, save_atomically
+from sb3_semdice.common.spaces import check_same_spaces
 from sb3_semdice.semdice import faults
 
 SelfSEMDICEFiles = TypeVar("SelfSEMDICEFiles", bound="SEMDICEFiles")
@@ -102,23 +104,57 @@ def unreadable_tensors_named(name: str) -> Iterator[None]:
         ) from None
 
 
+def replay_buffer_file(path: str | pathlib.Path | io.BufferedIOBase) -> str:
+    """
+    The file that SB3's ``load_replay_buffer`` reads: ``path``, or ``path`` with ``.pkl`` appended.
+
+    :param path: The path as given to ``load_replay_buffer``, or a file object.
+    :return: The file's path, or the file object's repr.
+    :raises FileNotFoundError: Where neither file exists (SB3 would name only the path with ``.pkl`` appended).
+    """
+    if not isinstance(path, (str, pathlib.Path)):
+        return repr(path)
+    for name in (os.fspath(path), f"{os.fspath(path)}.pkl"):
+        if os.path.isfile(name):
+            return name
+    raise FileNotFoundError(f"No replay buffer at {os.fspath(path)!r} (nor at {os.fspath(path) + '.pkl'!r}).")
+
+
+@contextmanager
+def unreadable_pickle_named(name: str) -> Iterator[None]:
+    """
+    Inside the block, raise pickle's error for a file cut short or corrupted as one naming the file.
+
+    :param name: How the error names the replay buffer's file.
+    """
+    try:
+        yield
+    except (pickle.UnpicklingError, EOFError) as error:
+        raise ValueError(
+            f"{name} cannot be read as a replay buffer ({type(error).__name__}: {error}): it was cut short or is "
+            "corrupted. Save the replay buffer again."
+        ) from error
+
+
 def check_loaded_replay_buffer(model: OffPolicyAlgorithm, path: str | pathlib.Path | io.BufferedIOBase) -> None:
     """
     Refuse a replay buffer just loaded into ``model`` that it cannot learn from: one collected in an env of other
     spaces or with another number of envs, one without the episodes' first observations when ``initial_state="p0"``
     reads them, or one whose observations hold NaN or inf.
+
+    :raises sb3_semdice.common.errors.SpaceMismatchError: For a buffer of other spaces (a ``ValueError``).
+    :raises ValueError: For the other buffers it cannot learn from.
     """
     buffer = model.replay_buffer
     assert buffer is not None  # SB3's load_replay_buffer has set it
-    for what, held, expected in (
-        ("observation", buffer.observation_space, model.observation_space),
-        ("action", buffer.action_space, model.action_space),
-    ):
-        if held != expected:
-            raise ValueError(
-                f"{path} holds a replay buffer of {what} space {held}, but this model's {what} space is {expected}: "
-                "load a buffer collected in this model's env."
-            )
+    check_same_spaces(
+        "this model",
+        (model.observation_space, model.action_space),
+        "the replay buffer",
+        (buffer.observation_space, buffer.action_space),
+        refused=f"Cannot load the replay buffer in {path} into this model",
+        fix="Load a buffer collected in this model's env.",
+    )
     if buffer.n_envs != model.n_envs:
         raise ValueError(
             f"{path} holds a replay buffer of {buffer.n_envs} envs, but this model steps {model.n_envs}: load it into "
@@ -139,6 +175,8 @@ def finite_parameters(
     """
     The parameters that ``set_parameters`` is given, read from their zip where they are in one; refused, naming the
     key, where a tensor (a weight, a running statistic, an optimizer's state) holds NaN or inf.
+
+    :raises InvalidParametersError: For a tensor that holds NaN or inf.
     """
     if isinstance(load_path_or_dict, dict):
         parameters = load_path_or_dict
@@ -147,7 +185,7 @@ def finite_parameters(
     for name, state in parameters.items():
         for key, tensor in _tensors(state, name):
             if tensor.is_floating_point() and not bool(th.isfinite(tensor).all()):
-                raise ValueError(
+                raise InvalidParametersError(
                     f"The parameters to set hold NaN or inf in {key}: set finite ones (this model was left as it was)."
                 )
     return parameters
@@ -170,6 +208,9 @@ def restored_on_error(model: OffPolicyAlgorithm, source: Any) -> Iterator[None]:
     """
     Inside the block, a failure to load state dicts into ``model`` (a wrong key or shape) restores every state dict
     that was loaded so far, and is raised as an error that names ``source`` and torch's keys.
+
+    :raises InvalidParametersError: For parameters that do not fit ``model``: a ``RuntimeError`` as torch's and
+        SB3's callers expect (SB3's ``load`` then shows its message), and a ``ValueError`` as SB3's own.
     """
     names = model._get_torch_save_params()[0]
     saved = {name: copy.deepcopy(_attribute(model, name).state_dict()) for name in names}
@@ -179,7 +220,9 @@ def restored_on_error(model: OffPolicyAlgorithm, source: Any) -> Iterator[None]:
         for name, state in saved.items():
             _attribute(model, name).load_state_dict(state)
         where = "the given dict" if isinstance(source, dict) else repr(source)
-        raise ValueError(f"The parameters in {where} do not fit this model (it was left as it was): {error}") from error
+        raise InvalidParametersError(
+            f"The parameters in {where} do not fit this model (it was left as it was): {error}"
+        ) from error
 
 
 def _attribute(model: Any, name: str) -> Any:
@@ -198,18 +241,25 @@ class SEMDICEFiles(AtomicSave, OffPolicyAlgorithm):
     initial_state: str
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        if isinstance(path, (str, pathlib.Path)) and not any(
-            os.path.isfile(name) for name in (os.fspath(path), f"{os.fspath(path)}.pkl")
-        ):
-            # SB3 would name only the path with ".pkl" appended.
-            raise FileNotFoundError(f"No replay buffer at {os.fspath(path)!r} (nor at {os.fspath(path) + '.pkl'!r}).")
-        previous = self.replay_buffer
+        """
+        SB3's ``load_replay_buffer`` (also after ``del model.replay_buffer``), with an error naming the file when it
+        is missing, cut short or corrupted, or holds a buffer this model cannot learn from
+        (:func:`check_loaded_replay_buffer`); a file that is refused leaves the model's own buffer in place.
+        Arguments as in :meth:`stable_baselines3.common.off_policy_algorithm.OffPolicyAlgorithm.load_replay_buffer`.
+        """
+        name = replay_buffer_file(path)
+        # SB3's tests delete the attribute before loading: then there is no buffer to put back.
+        had_buffer = hasattr(self, "replay_buffer")
+        previous = self.replay_buffer if had_buffer else None
         try:
-            super().load_replay_buffer(path, truncate_last_traj)
+            with unreadable_pickle_named(name):
+                super().load_replay_buffer(path, truncate_last_traj)
             check_loaded_replay_buffer(self, path)
         except Exception:
-            # A file that is refused, or cannot be read, leaves the model's own buffer in place.
-            self.replay_buffer = previous
+            if had_buffer:
+                self.replay_buffer = previous
+            else:
+                vars(self).pop("replay_buffer", None)
             raise
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
@@ -229,16 +279,23 @@ class SEMDICEFiles(AtomicSave, OffPolicyAlgorithm):
     ) -> SelfSEMDICEFiles:
         """
         SB3's ``load``, with a clear error naming the file when it is missing, truncated or corrupted, lacks ``data``
-        or ``policy.pth``, or was saved by another algorithm (SAC, TD3, PPO, ...). A model whose ``policy_kwargs`` do
-        not name ``n_critics`` loads with the number of Q heads its weights hold. Arguments as in
-        :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
+        or ``policy.pth``, was saved by another algorithm (SAC, TD3, PPO, ...), or holds parameters that do not fit
+        (:class:`~sb3_semdice.common.errors.InvalidParametersError`, as in ``set_parameters``). A model whose
+        ``policy_kwargs`` do not name ``n_critics`` loads with the number of Q heads its weights hold. Arguments as
+        in :meth:`stable_baselines3.common.base_class.BaseAlgorithm.load`.
         """
         name = repr(path) if isinstance(path, io.IOBase) else check_model_file(path)
         if "policy_kwargs" not in kwargs:
             source = path if isinstance(path, io.IOBase) else name
             custom_objects = with_saved_head_count(source, custom_objects)
-        with unreadable_tensors_named(name):
-            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        try:
+            with unreadable_tensors_named(name):
+                return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except InvalidParametersError as error:
+            # SB3's load hands set_parameters a dict: name the file, and torch's or SB3's own words.
+            raise InvalidParametersError(
+                f"{name} holds parameters that do not fit the model it describes: {error.__cause__ or error}"
+            ) from error
 
     def set_parameters(
         self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: th.device | str = "auto"
