@@ -91,8 +91,9 @@ def test_the_study_bootstraps_as_it_always_has():
 def test_aggregates_equal_rliables_on_a_small_score_matrix():
     # (seeds, tasks, evaluations): 3 seeds, walker stand and walk, quadruped stand; 2 evaluations.
     curves = np.random.default_rng(0).uniform(0.0, 600.0, size=(3, 3, 2))
-    scores = curves[..., -1] / 1000.0
-    aggregate = arm_aggregate(curves, scores, ["walker", "walker", "quadruped"], [0, 100], FEW)
+    normalized_curves = curves / 1000.0
+    scores = normalized_curves[..., -1]
+    aggregate = arm_aggregate(curves, normalized_curves, ["walker", "walker", "quadruped"], [0, 100], FEW)
 
     def iqm_and_gap(values):
         return np.array([metrics.aggregate_iqm(values), metrics.aggregate_optimality_gap(values, 1.0)])
@@ -125,6 +126,8 @@ def test_aggregates_equal_rliables_on_a_small_score_matrix():
         "low": pytest.approx(low.tolist()),
         "high": pytest.approx(high.tolist()),
     }
+    # The curve in the tables' units: the same IQM of the expert-normalised scores.
+    assert aggregate["normalized_curve"]["iqm"] == pytest.approx((per_evaluation / 1000.0).tolist())
 
 
 def test_the_probability_of_improvement_is_rliables_and_its_interval_follows_the_seed():
@@ -710,9 +713,14 @@ def test_the_data_arms_hand_on_each_pre_trainings_relabelled_buffer(tmp_path, fe
     cache = load_json(folder / "runs.json")
     stale = {**cache["walker/stand/semdice+data/seed0"], "prior_data": {"prior_fraction": 0.5, "offline_updates": 9}}
     assert not runs.is_done({"walker/stand/semdice+data/seed0": stale}, "walker", "stand", "semdice+data", 0)
-    write_rst(results, tmp_path / "tables.rst")
-    assert ".. list-table::" in (tmp_path / "tables.rst").read_text()
-    assert "SEMDICE data alone, offline" in (tmp_path / "tables.rst").read_text()
+    write_rst({**results, "default_rule": rule}, tmp_path / "tables" / "tuning.inc")
+    tables = (tmp_path / "tables" / "tuning.inc").read_text()
+    assert ".. list-table::" in tables and "SEMDICE data alone, offline" in tables
+    assert "Coverage of the data arms' buffers" in tables and "walker_seed0" in tables
+    assert (
+        "**The rule for the default**" in tables
+        and f"The default {'stays' if rule['default'] == 'warm-anchor' else 'becomes'}" in tables
+    )
 
 
 def test_keywords_added_after_the_cached_runs_leave_their_configuration_while_at_their_defaults():

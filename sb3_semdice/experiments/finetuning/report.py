@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from sb3_semdice.experiments.finetuning.config import ARMS, METHOD_NAMES, SCRATCH, WARM, arm_label, arm_method, run_key
+from sb3_semdice.experiments.finetuning.default_rule import MARGIN
 from sb3_semdice.experiments.finetuning.results import WORTH_IT_FACTOR
 from sb3_semdice.experiments.grid import save_json
 from sb3_semdice.experiments.plotting import pyplot, save_figure
@@ -180,7 +181,41 @@ def write_rst(results: dict[str, Any], path: Path) -> None:
     improvements = [describe_improvement(improvement) for improvement in results["blocks"]["main"]["improvement"]]
     if improvements:
         parts.append("\n".join(f"* {line}" for line in improvements) + "\n")
+    if results.get("coverage"):
+        rows = [f"   * - {model}\n     - {entropy:.1f}" for model, entropy in results["coverage"].items()]
+        header = ".. list-table::\n   :header-rows: 1\n\n   * - pre-trained buffer\n     - state entropy (nats)"
+        parts.append("**Coverage of the data arms' buffers**:\n\n" + "\n".join([header, *rows]) + "\n")
+    if "default_rule" in results:
+        parts.append(rule_rst(results["default_rule"]))
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(parts))
+
+
+def rule_rst(rule: dict[str, Any]) -> str:
+    """
+    :return: the rule for the default applied
+        (:func:`~sb3_semdice.experiments.finetuning.default_rule.apply_default_rule`), as a reST table and a verdict
+    """
+    tasks = list(next(iter(rule["arms"].values()))["tasks"])
+    lines = [".. list-table::", "   :header-rows: 1", "", "   * - arm", *(f"     - {task}" for task in tasks)]
+    lines += ["     - score", "     - qualifies"]
+    for arm, value in rule["arms"].items():
+        lines.append(f"   * - {arm_label(arm)}")
+        for task in tasks:
+            row = value["tasks"][task]
+            mark = "" if row["margin_met"] else f" (below {MARGIN} × scratch)"
+            lines.append(f"     - {row['final']:.1f} / {row['reference']:.1f} = {row['ratio']:.2f}{mark}")
+        lines += [f"     - {value['score']:.3f}", f"     - {'yes' if value['qualifies'] else 'no'}"]
+    verdict = (
+        f"The default stays ``{rule['incumbent']}``."
+        if rule["default"] == rule["incumbent"]
+        else f"The default becomes ``{rule['default']}``."
+    )
+    return (
+        "**The rule for the default**, final return / max(scratch, step 0) per task:\n\n"
+        + "\n".join(lines)
+        + (f"\n\n{verdict}\n")
+    )
 
 
 def profile_path(figure: Path) -> Path:
@@ -241,7 +276,8 @@ def plot_profiles(results: dict[str, Any], path: Path) -> None:
 def plot_study(results: dict[str, Any], path: Path) -> None:
     """
     Evaluation return against fine-tuning steps: one panel per task (mean ± std over the seeds of each arm
-    that ran on it) and one per block (the IQM over tasks x seeds with its 95 % band).
+    that ran on it) and one per block (the IQM over tasks x seeds of the expert-normalised scores, the tables' units,
+    with its 95 % band).
 
     :param results: the study's results, as written to its JSON
     """
@@ -271,14 +307,16 @@ def plot_study(results: dict[str, Any], path: Path) -> None:
         ax.set_title(f"{domain} {task}", fontsize="medium")
     for ax, (name, summary) in zip(axes.flat[len(panels) :], summaries.items(), strict=False):
         for arm, aggregate in summary["aggregate"].items():
-            curve = aggregate["curve"]
+            curve = aggregate["normalized_curve"]
             ax.plot(curve["timesteps"], curve["iqm"], color=colours[arm], label=arm_label(arm))
             ax.fill_between(curve["timesteps"], curve["low"], curve["high"], color=colours[arm], alpha=0.15)
         ax.set_title(f"IQM, {name}: {len(summary['tasks'])} tasks x {len(summary['seeds'])} seeds", fontsize="medium")
+        ax.set_ylabel("expert-normalised score")
     for ax in axes.flat[:count]:
         ax.set_xlabel("fine-tuning env steps")
-        ax.set_ylabel("evaluation return")
         ax.grid(alpha=0.3)
+    for ax in axes.flat[: len(panels)]:
+        ax.set_ylabel("evaluation return")
     handles = {
         label: handle for ax in axes.flat[:count] for handle, label in zip(*ax.get_legend_handles_labels(), strict=True)
     }

@@ -259,17 +259,24 @@ def performance_profiles(scores: dict[str, np.ndarray], bootstrap: Bootstrap = B
 
 
 def arm_aggregate(
-    curves: np.ndarray, scores: np.ndarray, domains: list[str], timesteps: list[int], bootstrap: Bootstrap = BOOTSTRAP
+    curves: np.ndarray,
+    normalized_curves: np.ndarray,
+    domains: list[str],
+    timesteps: list[int],
+    bootstrap: Bootstrap = BOOTSTRAP,
 ) -> dict[str, Any]:
     """
     :param curves: the arm's evaluation returns, shape (seeds, tasks, evaluations)
-    :param scores: its expert-normalised final scores, shape (seeds, tasks)
+    :param normalized_curves: the same, expert-normalised; the last evaluation's are the arm's final scores
     :param domains: each task's domain
     :param timesteps: the steps of the evaluations
     :return: ``final``: the IQM of the final returns; ``expert_normalized``: the IQM and the optimality gap of the
         scores, and the IQM of each domain's; ``normalised_area`` (:func:`normalised_area`); ``curve``: the IQM of
-        each evaluation's returns with its interval; every aggregate over tasks x seeds, as an :func:`estimate`
+        each evaluation's returns with its interval, and ``normalized_curve`` the same of the expert-normalised
+        scores (the units of the tables: raw returns pool tasks of different scales); every aggregate over tasks x
+        seeds, as an :func:`estimate`
     """
+    scores = normalized_curves[..., -1]
     (final,), final_interval = interval_estimate(curves[..., -1], iqm, bootstrap)
     (score_iqm, gap), score_intervals = interval_estimate(scores, iqm_and_optimality_gap, bootstrap)
     per_domain = {}
@@ -278,6 +285,7 @@ def arm_aggregate(
         (value,), interval = interval_estimate(scores[:, columns], iqm, bootstrap)
         per_domain[domain] = {"iqm": estimate(value, interval[:, 0])}
     curve, (low, high) = interval_estimate(curves, iqm_per_evaluation, bootstrap)
+    scored, (scored_low, scored_high) = interval_estimate(normalized_curves, iqm_per_evaluation, bootstrap)
     return {
         "final": {"iqm": estimate(final, final_interval[:, 0])},
         "expert_normalized": {
@@ -287,6 +295,12 @@ def arm_aggregate(
         },
         "normalised_area": normalised_area(list(np.moveaxis(curves, 1, 0))),
         "curve": {"timesteps": timesteps, "iqm": curve.tolist(), "low": low.tolist(), "high": high.tolist()},
+        "normalized_curve": {
+            "timesteps": timesteps,
+            "iqm": scored.tolist(),
+            "low": scored_low.tolist(),
+            "high": scored_high.tolist(),
+        },
     }
 
 
@@ -351,7 +365,7 @@ def summarise_block(cache: dict[str, Any], block: dict[str, Any], bootstrap: Boo
         "seeds": block["seeds"],
         "per_task": per_task,
         "aggregate": {
-            arm: arm_aggregate(curves[arm], scores[arm], domains, timesteps, bootstrap) for arm in block["arms"]
+            arm: arm_aggregate(curves[arm], normalized[arm], domains, timesteps, bootstrap) for arm in block["arms"]
         },
         "profile": performance_profiles(scores, bootstrap),
         "improvement": improvement,
