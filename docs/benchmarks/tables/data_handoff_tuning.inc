@@ -9,41 +9,47 @@
      - SEMDICE, default hand-off
      - SEMDICE data, fresh actor
      - SEMDICE actor + data
-     - step 0: scratch / warm-anchor / data / semdice+data
+     - SEMDICE actor + data without offline warm-up
+     - step 0: scratch / warm-anchor / data / semdice+data / semdice+data-warmup
    * - walker
      - stand
      - 176.5 ± 6.3 (0.179)
      - 283.5 ± 8.7 (0.288)
      - 183.4 ± 63.8 (0.186)
      - 345.0 ± 9.4 (0.351)
-     - 139.0 / 335.1 / 139.0 / 335.1
+     - 369.3 ± 41.6 (0.375)
+     - 139.0 / 335.1 / 139.0 / 335.1 / 335.1
    * - walker
      - walk
      - 24.5 ± 1.7 (0.025)
      - 135.6 ± 34.0 (0.140)
      - 42.4 ± 1.4 (0.044)
      - 154.5 ± 26.1 (0.159)
-     - 24.4 / 171.8 / 24.4 / 171.8
+     - 168.4 ± 6.6 (0.173)
+     - 24.4 / 171.8 / 24.4 / 171.8 / 171.8
    * - quadruped
      - stand
      - 150.4 ± 114.1 (0.164)
      - 95.0 ± 18.9 (0.103)
      - 230.1 ± 77.1 (0.250)
      - 265.3 ± 56.0 (0.288)
-     - 283.7 / 77.0 / 283.7 / 77.0
+     - 244.3 ± 23.5 (0.265)
+     - 283.7 / 77.0 / 283.7 / 77.0 / 77.0
    * - quadruped
      - walk
      - 98.5 ± 30.4 (0.114)
      - 156.4 ± 4.7 (0.181)
      - 142.2 ± 12.4 (0.164)
      - 66.0 ± 45.6 (0.076)
-     - 141.6 / 35.8 / 141.6 / 35.8
+     - 34.0 ± 1.7 (0.039)
+     - 141.6 / 35.8 / 141.6 / 35.8 / 35.8
    * - IQM [95 % CI]
      - 4 tasks x 2 seeds
      - 100.9 [52.2, 152.7]
      - 149.1 [129.0, 165.3]
      - 139.3 [124.7, 194.7]
      - 209.9 [168.9, 250.9]
+     - 206.3 [191.3, 221.4]
      - 
    * - IQM [95 % CI]
      - expert-normalised
@@ -51,6 +57,7 @@
      - 0.165 [0.143, 0.180]
      - 0.154 [0.136, 0.208]
      - 0.222 [0.180, 0.266]
+     - 0.219 [0.203, 0.236]
      - 
    * - optimality gap [95 % CI]
      - expert-normalised
@@ -58,6 +65,7 @@
      - 0.822 [0.808, 0.836]
      - 0.839 [0.802, 0.876]
      - 0.781 [0.753, 0.810]
+     - 0.787 [0.770, 0.804]
      - 
    * - return / step 0, mean after step 0
      - 
@@ -65,11 +73,13 @@
      - 1.206
      - 0.940
      - 1.605
+     - 1.287
      - 
 
 * Probability of improvement, P(warm-anchor > scratch) on the expert-normalised scores: 0.88 [0.75, 1.00]
 * Probability of improvement, P(warm-anchor > data) on the expert-normalised scores: 0.69 [0.50, 0.75]
 * Probability of improvement, P(warm-anchor > semdice+data) on the expert-normalised scores: 0.31 [0.25, 0.50]
+* Probability of improvement, P(warm-anchor > semdice+data-warmup) on the expert-normalised scores: 0.31 [0.25, 0.50]
 
 **Coverage of the data arms' buffers**:
 
