@@ -56,6 +56,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_semdice.baselines import CIC, RandomPolicy
 from sb3_semdice.common.density import kozachenko_leonenko_entropy
 from sb3_semdice.common.files import atomic_path
+from sb3_semdice.common.relabel import held_transitions
 from sb3_semdice.common.spaces import check_same_spaces, same_or_transposed
 from sb3_semdice.common.validation import is_int
 
@@ -429,13 +430,14 @@ def buffer_state_entropy(
     :param scale: as :func:`state_entropy`'s
     :param seed: seed of the draw
     :return: the entropy estimate
-    :raises ValueError: for a Dict buffer, or one holding no more than ``k`` states
+    :raises ValueError: for a Dict buffer, one with ``optimize_memory_usage=True`` (no next observations of its own),
+        or one holding no more than ``k`` states
     """
     _check_sizes(n_states, k)
     if isinstance(buffer.next_observations, dict):
         raise ValueError("buffer_state_entropy measures flat observations, not a Dict buffer's.")
-    rows = np.arange(buffer.buffer_size if buffer.full else buffer.pos)
-    states = buffer.next_observations[rows].reshape(-1, buffer.next_observations.shape[-1]).astype(np.float64)
+    # Flat observations, the env dimension folded: [transitions, observation size].
+    states = held_transitions(buffer)["next_observations"].astype(np.float64)
     if len(states) <= k:
         raise ValueError(f"The buffer holds {len(states)} states, which k={k} neighbours need more than.")
     chosen = np.random.default_rng(seed).choice(len(states), size=min(n_states, len(states)), replace=False)

@@ -14,6 +14,8 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_semdice.common.spaces import check_same_spaces
+
 
 class PriorDataReplayBuffer(ReplayBuffer):
     """
@@ -72,20 +74,20 @@ class PriorDataReplayBuffer(ReplayBuffer):
         """
         :param prior: the prior transitions, e.g. :func:`~sb3_semdice.common.relabel.relabel`'s buffer; sampled
             on this buffer's device
-        :raises ValueError: for a prior of other spaces, a Dict one, or an empty one
+        :raises ValueError: for a prior of other spaces (a ``SpaceMismatchError``), a Dict one, or an empty one
         """
         if isinstance(prior, DictReplayBuffer) or not isinstance(prior, ReplayBuffer):
             raise ValueError(f"The prior data must be an SB3 ReplayBuffer of array observations, not {prior!r}.")
         if prior.size() == 0:
             raise ValueError("The prior buffer holds no transitions.")
-        for kind, own, other in (
-            ("observation", self.observation_space, prior.observation_space),
-            ("action", self.action_space, prior.action_space),
-        ):
-            if own != other:
-                raise ValueError(
-                    f"The prior data's {kind} space is {other}, the model's {own}: hand on data of the same domain."
-                )
+        check_same_spaces(
+            "the model",
+            (self.observation_space, self.action_space),
+            "the prior data",
+            (prior.observation_space, prior.action_space),
+            refused="Cannot mix this prior data into the model's batches",
+            fix="Hand on data of the same domain.",
+        )
         prior.device = self.device
         self.prior = prior
 

@@ -23,14 +23,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.envs.registration import register, registry
 
 from sb3_semdice.envs.registration import (
-    DOMAINS,
-    PRETRAIN,
-    PRETRAIN_TASKS,
-    TASKS,
     make_env,
+    register_every_task,
     urlb_env_id,
 )
 from sb3_semdice.envs.wrappers import RewardFreeWrapper
@@ -144,19 +140,7 @@ def make_pixel_env(
     return RewardFreeWrapper(env) if reward_free else env
 
 
-def _register_once(env_id: str, domain: str, **kwargs: Any) -> None:
-    if env_id not in registry:
-        register(
-            env_id,
-            # No TimeLimit: dm-control ends the episode itself, after the same env steps whatever the action repeat.
-            entry_point=make_pixel_env,  # type: ignore[arg-type]  # gymnasium types it as a keywords-only creator
-            kwargs={"domain": domain, **kwargs},
-        )
-
-
 def register_pixel_envs() -> None:
     """Register every ``urlb/<domain>-<task>-pixels-v0`` id and each domain's pre-training one, once."""
-    for domain in DOMAINS:
-        for task in TASKS[domain]:
-            _register_once(pixel_env_id(domain, task), domain, task=task)
-        _register_once(pixel_env_id(domain, PRETRAIN), domain, task=PRETRAIN_TASKS[domain], reward_free=True)
+    # No TimeLimit: dm-control ends the episode itself, after the same env steps whatever the action repeat.
+    register_every_task(pixel_env_id, make_pixel_env, time_limit=False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -116,21 +117,31 @@ def make_urlb_env(domain: str, task: str, seed: int | None = None, **kwargs: Any
     return env
 
 
-def _register_once(env_id: str, domain: str, **kwargs: Any) -> None:
-    # Both the plugin entry point and `import sb3_semdice.envs` run the registration: a second run leaves the ids as
-    # they are instead of making gymnasium warn about overriding each.
-    if env_id not in registry:
-        register(
-            env_id,
-            entry_point=make_env,  # type: ignore[arg-type]  # gymnasium types it as a keywords-only creator
-            max_episode_steps=EPISODE_STEPS[domain],
-            kwargs={"domain": domain, **kwargs},
-        )
+def register_every_task(
+    env_id: Callable[[str, str], str], entry_point: Callable[..., gym.Env], time_limit: bool = True
+) -> None:
+    """
+    Register an id for every task and for each domain's reward-free pre-training, each once: both the plugin entry
+    point and ``import sb3_semdice.envs`` run the registration, and a second run leaves the ids as they are instead of
+    making gymnasium warn about overriding each.
+
+    :param env_id: the id of a (domain, task), ``PRETRAIN`` among the tasks
+    :param entry_point: makes the env from ``domain``, ``task`` and, for pre-training, ``reward_free=True``
+    :param time_limit: give each id its domain's episode length (else the env ends its episodes itself)
+    """
+    for domain in DOMAINS:
+        tasks: dict[str, dict[str, Any]] = {task: {"task": task} for task in TASKS[domain]}
+        tasks[PRETRAIN] = {"task": PRETRAIN_TASKS[domain], "reward_free": True}
+        for task, kwargs in tasks.items():
+            if env_id(domain, task) not in registry:
+                register(
+                    env_id(domain, task),
+                    entry_point=entry_point,  # type: ignore[arg-type]  # gymnasium types it as a keywords-only creator
+                    max_episode_steps=EPISODE_STEPS[domain] if time_limit else None,
+                    kwargs={"domain": domain, **kwargs},
+                )
 
 
 def register_urlb_envs() -> None:
     """Register every ``urlb/<domain>-<task>-v0`` id and each domain's ``urlb/<domain>-pretrain-v0``, once."""
-    for domain in DOMAINS:
-        for task in TASKS[domain]:
-            _register_once(urlb_env_id(domain, task), domain, task=task)
-        _register_once(urlb_env_id(domain, PRETRAIN), domain, task=PRETRAIN_TASKS[domain], reward_free=True)
+    register_every_task(urlb_env_id, make_env)

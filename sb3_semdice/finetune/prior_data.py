@@ -251,19 +251,14 @@ def prior_data_from_args(args: argparse.Namespace) -> tuple[str | None, PriorDat
         copied
     :raises ValueError: for the data flags without ``--prior-buffer``, or bad values
     """
-    pool = args.prior_fraction == "pool"
-    given = {
-        "--prior-fraction": args.prior_fraction != "0.5",
-        "--offline-updates": args.offline_updates != 0,
-        "--fresh-actor": args.fresh_actor,
-    }
     if args.prior_buffer is None:
-        flags = [flag for flag, set_ in given.items() if set_ and flag != "--fresh-actor"]
+        given = {"--prior-fraction": args.prior_fraction != "0.5", "--offline-updates": args.offline_updates != 0}
+        flags = [flag for flag, set_ in given.items() if set_]
         if flags:
             raise ValueError(f"{', '.join(flags)} say how to use prior data: add --prior-buffer PKL.")
         return None, None, not args.fresh_actor
     try:
-        fraction = None if pool else float(args.prior_fraction)
+        fraction = None if args.prior_fraction == "pool" else float(args.prior_fraction)
     except ValueError:
         raise ValueError(f"--prior-fraction takes a number in [0, 1] or 'pool', not {args.prior_fraction!r}.") from None
     return (

@@ -354,8 +354,6 @@ class SEMDICE(serialization.SEMDICEFiles):
 
     def _augmented(self, replay_data: Any) -> Any:
         """The batch with each of its observations augmented (``policy.augment``), independently, as DrQ does."""
-        if self.policy.random_shift == 0:
-            return replay_data
         fields = ("observations", "next_observations", "initial_observations")
         present = [name for name in fields if getattr(replay_data, name, None) is not None]
         return replay_data._replace(**{name: self.policy.augment(getattr(replay_data, name)) for name in present})
